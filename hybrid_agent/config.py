@@ -1,0 +1,101 @@
+"""Service settings, read from the environment (prefix ``HYBRID_AGENT_``, nested with ``__``).
+
+Settings are built by :func:`get_settings`, never at import time, so tests and the CLI can build
+them with overrides (``get_settings(data_dir=tmp_path)``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+PlannerKind = Literal["rules", "llm"]
+
+
+class PlannerSettings(BaseModel):
+    """Which planner backend answers, and the limits of the LLM backend."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: PlannerKind = Field("rules", description="`rules` (offline, default) or `llm`.")
+    base_url: str = Field(
+        "http://127.0.0.1:11434/v1",
+        description="OpenAI-compatible base URL; `/chat/completions` is appended.",
+    )
+    model: str = Field("llama3.1", description="Model name sent to the endpoint.")
+    api_key: SecretStr | None = Field(None, description="Bearer token, if the endpoint needs one.")
+    timeout_s: float = Field(10.0, gt=0, le=600, description="Deadline for one HTTP call.")
+    max_retries: int = Field(2, ge=0, le=10, description="Retries on 429, 5xx and timeouts.")
+    max_retry_wait_s: float = Field(
+        5.0, ge=0, le=120, description="Longest Retry-After honoured; longer waits fall back."
+    )
+    temperature: float = Field(0.0, ge=0, le=2)
+    seed: int | None = Field(0, description="Sent to the endpoint; part of the reply-cache key.")
+    max_tokens: int = Field(1024, ge=16, le=32768, description="Completion tokens per call.")
+    budget_calls: int | None = Field(
+        None, ge=0, description="Calls allowed per planner instance; then rules answer."
+    )
+    budget_tokens: int | None = Field(
+        None, ge=0, description="Tokens (prompt + completion) allowed; then rules answer."
+    )
+    every_n: int = Field(100, ge=1, le=1_000_000, description="Steps between strategy requests.")
+    deadline_s: float = Field(
+        2.0, gt=0, le=600, description="How long the agent waits for a strategy before rules."
+    )
+    cache_dir: Path | None = Field(
+        None, description="Reply cache directory; default `<data_dir>/planner_cache`."
+    )
+
+
+class Settings(BaseSettings):
+    """Everything the service, CLI and jobs read from the environment."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="HYBRID_AGENT_", env_nested_delimiter="__", extra="forbid"
+    )
+
+    data_dir: Path = Field(Path("./data"), description="SQLite file, artifacts and models.")
+    database_url: str | None = Field(
+        None, description="SQLAlchemy URL; default `sqlite:///<data_dir>/hybrid_agent.db`."
+    )
+    host: str = Field("127.0.0.1", description="Bind address of `hybrid-agent serve`.")
+    port: int = Field(8000, ge=1, le=65535)
+    api_keys: list[SecretStr] = Field(
+        default_factory=list,
+        description="Accepted `X-API-Key` values. Without keys the service binds to loopback only.",
+    )
+    max_body_bytes: int = Field(2_000_000, ge=1024, description="Largest accepted request body.")
+    planner: PlannerSettings = Field(default_factory=PlannerSettings)
+    job_backend: Literal["local", "ray"] = Field("local", description="Where training jobs run.")
+    ray_address: str | None = Field(None, description="`ray.init(address=...)`; None = local.")
+    max_concurrent_jobs: int = Field(1, ge=1, le=64, description="Worker processes at once.")
+    torch_threads: int | None = Field(None, ge=1, le=256, description="torch intra-op threads.")
+
+    @field_validator("data_dir")
+    @classmethod
+    def _expand(cls, v: Path) -> Path:
+        return v.expanduser()
+
+    @property
+    def sqlalchemy_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'hybrid_agent.db').resolve()}"
+
+    @property
+    def artifacts_dir(self) -> Path:
+        return self.data_dir / "artifacts"
+
+    @property
+    def models_dir(self) -> Path:
+        return self.data_dir / "models"
+
+    @property
+    def planner_cache_dir(self) -> Path:
+        return self.planner.cache_dir or self.data_dir / "planner_cache"
+
+
+def get_settings(**overrides: Any) -> Settings:
+    """Build settings from the environment, with keyword overrides taking precedence."""
+    return Settings(**overrides)

@@ -1,0 +1,80 @@
+"""The seam between the agent and its planners: a Protocol and the record of each call."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Generic, Literal, Protocol, TypeVar, runtime_checkable
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from hybrid_agent.planner.schemas import (
+    Analysis,
+    Curriculum,
+    EpisodeDigest,
+    PlanningContext,
+    RewardSpec,
+    Strategy,
+    TaskInfo,
+)
+
+Capability = Literal["strategy", "reward_shaping", "curriculum", "analyze"]
+Outcome = Literal["ok", "repaired", "fallback"]
+
+T = TypeVar("T", bound=BaseModel)
+
+
+class PlannerCall(BaseModel):
+    """One planner call, as recorded with the episode or job that made it (DESIGN rule 3)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    capability: Capability
+    backend: Literal["rules", "llm"]
+    model: str | None = None
+    prompt_hash: str | None = None
+    schema_hash: str | None = None
+    latency_ms: float = Field(0.0, ge=0)
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+    cache_hit: bool = False
+    attempts: int = Field(1, ge=0, description="HTTP requests made (0 = answered locally).")
+    outcome: Outcome = "ok"
+    fallback_reason: str | None = Field(None, max_length=500)
+    requested_at_step: int | None = None
+    effective_step: int | None = Field(
+        None, description="Step at which the answer took effect (set by the agent loop)."
+    )
+
+
+@dataclass(frozen=True)
+class Planned(Generic[T]):
+    """An answer together with the record of the call that produced it."""
+
+    value: T
+    call: PlannerCall
+
+
+@dataclass
+class Stopwatch:
+    """Milliseconds since construction; for ``PlannerCall.latency_ms``."""
+
+    start: float = field(default_factory=time.perf_counter)
+
+    def ms(self) -> float:
+        return (time.perf_counter() - self.start) * 1000.0
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """Every backend answers all four capabilities with validated, bounded data."""
+
+    name: str
+
+    def strategy(self, ctx: PlanningContext) -> Planned[Strategy]: ...
+
+    def reward_shaping(self, task: TaskInfo) -> Planned[RewardSpec]: ...
+
+    def curriculum(self, task: TaskInfo) -> Planned[Curriculum]: ...
+
+    def analyze(self, digest: EpisodeDigest) -> Planned[Analysis]: ...
