@@ -8,6 +8,7 @@ the agent loop, the store, the service and the training jobs.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from typing import Annotated, Any, Literal
@@ -310,7 +311,11 @@ def answer_schema(model: type[BaseModel]) -> dict[str, Any]:
     return model.model_json_schema()
 
 
+@functools.cache
 def schema_hash(model: type[BaseModel]) -> str:
-    """Stable short hash of an answer model's schema (recorded with every planner call)."""
+    """Stable short hash of an answer model's schema (recorded with every planner call).
+
+    Cached: building a pydantic JSON schema costs milliseconds and the models never change.
+    """
     blob = json.dumps(answer_schema(model), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

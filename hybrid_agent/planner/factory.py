@@ -1,0 +1,29 @@
+"""Choose a planner backend from settings, with a per-request override of the kind."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import get_args
+
+from hybrid_agent.config import PlannerKind, PlannerSettings
+from hybrid_agent.planner.llm import LLMPlanner
+from hybrid_agent.planner.protocol import Planner
+from hybrid_agent.planner.rules import RulesPlanner
+
+PLANNER_KINDS: tuple[str, ...] = get_args(PlannerKind)
+
+
+def make_planner(
+    settings: PlannerSettings, *, kind: str | None = None, cache_dir: Path | None = None
+) -> Planner:
+    """The backend ``kind`` (default ``settings.kind``): ``rules`` or ``llm``.
+
+    ``cache_dir`` (default ``settings.cache_dir``) holds the LLM reply cache; with neither set
+    the LLM planner keeps no cache. Unknown kinds raise ``ValueError`` naming the kind.
+    """
+    kind = settings.kind if kind is None else kind
+    if kind == "rules":
+        return RulesPlanner()
+    if kind == "llm":
+        return LLMPlanner(settings=settings, cache_dir=cache_dir or settings.cache_dir)
+    raise ValueError(f"unknown planner kind {kind!r}; expected one of {', '.join(PLANNER_KINDS)}")

@@ -1,0 +1,421 @@
+"""The LLM planner: any OpenAI-compatible ``/chat/completions`` endpoint, answers as data.
+
+One planner call goes like this (every step recorded in its :class:`PlannerCall`):
+
+1. Budget: when the calls or tokens allowed to this instance are spent -> rules, ``budget``.
+2. Reply cache: a hit returns the stored answer, ``cache_hit=True``, no HTTP.
+3. Request with ``response_format`` ``json_schema`` (strict; see :mod:`.wire`). A 400 answer
+   means the server lacks schema support: the same request goes again as ``json_object`` with
+   the schema in the system prompt, and once that works the instance keeps using JSON mode.
+4. 429, 5xx and timeouts are retried up to ``max_retries`` times, waiting ``Retry-After``
+   (seconds or an HTTP date) or a short backoff; a wait longer than ``max_retry_wait_s`` falls
+   back at once. Each HTTP request has the deadline ``timeout_s``.
+5. The reply is checked: ``finish_reason == "length"`` (cut off) and content that isn't JSON,
+   doesn't validate against the answer model, or names actions/features/skills the input
+   doesn't have, are invalid; the model is asked again once with the error text, then the call
+   falls back. A refusal falls back without a re-ask.
+
+A fallback answers with the rules planner's answer for the same input. Fallback reasons:
+``budget``, ``timeout``, ``rate_limited``, ``server_error: <status>``,
+``retry_after_too_long: ...``, ``unreachable: ...``, ``http_<status>: ...``, ``refusal: ...``,
+``bad_response: ...``, ``invalid: ...``.
+
+Worst case, one call takes ``2 * (max_retries + 1)`` requests of up to ``timeout_s`` each, plus
+the retry waits; the agent never waits for it (it runs off the step path, DESIGN rule 2).
+"""
+
+from __future__ import annotations
+
+import email.utils
+import hashlib
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, TypeVar
+
+import httpx
+from pydantic import BaseModel, ValidationError
+
+from hybrid_agent.config import PlannerSettings
+from hybrid_agent.planner import prompts
+from hybrid_agent.planner.cache import ReplyCache, cache_key
+from hybrid_agent.planner.checks import (
+    analysis_problems,
+    curriculum_problems,
+    reward_problems,
+    strategy_problems,
+)
+from hybrid_agent.planner.protocol import Capability, Outcome, Planned, PlannerCall, Stopwatch
+from hybrid_agent.planner.rules import RulesPlanner
+from hybrid_agent.planner.schemas import (
+    Analysis,
+    Curriculum,
+    EpisodeDigest,
+    PlanningContext,
+    RewardSpec,
+    Strategy,
+    TaskInfo,
+    schema_hash,
+)
+from hybrid_agent.planner.wire import WireError, from_wire, wire_schema
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T", bound=BaseModel)
+
+BACKOFF_S = 0.25  # first wait when a 429/5xx carries no Retry-After; doubles per retry
+
+
+class _Fallback(Exception):
+    """Stop asking; answer with the rules planner. ``args[0]`` is the recorded reason."""
+
+
+class _Invalid(Exception):
+    """The reply can't be used; ``args[0]`` is sent back to the model on the re-ask."""
+
+
+@dataclass
+class _Reply:
+    content: str
+    finish_reason: str | None
+
+
+@dataclass
+class _Tally:
+    """What one planner call spent."""
+
+    attempts: int = 0
+    prompt_tokens: int | None = None
+    completion_tokens: int | None = None
+
+    def add_usage(self, usage: Any) -> int:
+        """Add a reply's ``usage``; returns the tokens it reports."""
+        if not isinstance(usage, dict):
+            return 0
+        prompt, completion = usage.get("prompt_tokens"), usage.get("completion_tokens")
+        spent = 0
+        if isinstance(prompt, int) and prompt >= 0:
+            self.prompt_tokens = (self.prompt_tokens or 0) + prompt
+            spent += prompt
+        if isinstance(completion, int) and completion >= 0:
+            self.completion_tokens = (self.completion_tokens or 0) + completion
+            spent += completion
+        return spent
+
+
+def retry_after_s(value: str | None) -> float | None:
+    """``Retry-After`` in seconds from delta-seconds or an HTTP date; None if absent/garbled."""
+    if not value:
+        return None
+    try:
+        seconds = float(value)
+    except ValueError:
+        try:
+            when = email.utils.parsedate_to_datetime(value)
+        except (TypeError, ValueError):
+            return None
+        if when.tzinfo is None:
+            when = when.replace(tzinfo=UTC)
+        seconds = (when - datetime.now(UTC)).total_seconds()
+    return None if math.isnan(seconds) else max(0.0, seconds)
+
+
+def prompt_hash(messages: list[prompts.Message]) -> str:
+    blob = json.dumps(messages, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+class LLMPlanner:
+    """Planner over an OpenAI-compatible endpoint, with the rules planner as its fallback.
+
+    Thread-safe: the agent loop calls it from a worker thread; budget counters are shared by
+    all calls of one instance.
+    """
+
+    name = "llm"
+
+    def __init__(
+        self,
+        *,
+        settings: PlannerSettings,
+        cache_dir: Path | None = None,
+        rules: RulesPlanner | None = None,
+        client: httpx.Client | None = None,
+    ) -> None:
+        self.settings = settings
+        self.rules = rules or RulesPlanner()
+        self.cache = ReplyCache(cache_dir) if cache_dir is not None else None
+        headers = {}
+        if settings.api_key is not None:
+            headers["Authorization"] = f"Bearer {settings.api_key.get_secret_value()}"
+        self._own_client = client is None
+        self._client = client or httpx.Client(headers=headers, timeout=settings.timeout_s)
+        self._url = settings.base_url.rstrip("/") + "/chat/completions"
+        self._lock = threading.Lock()
+        self._schema_supported = True
+        self.calls_used = 0
+        self.tokens_used = 0
+
+    @property
+    def schema_supported(self) -> bool:
+        """False once the server rejected ``json_schema`` and answered in JSON mode."""
+        return self._schema_supported
+
+    def close(self) -> None:
+        if self._own_client:
+            self._client.close()
+
+    # ------------------------------------------------------------------ capabilities
+
+    def strategy(self, ctx: PlanningContext) -> Planned[Strategy]:
+        return self._plan(
+            "strategy",
+            Strategy,
+            prompts.strategy_messages(ctx),
+            check=lambda answer: strategy_problems(answer, ctx),
+            fallback=lambda: self.rules.strategy(ctx).value,
+            step=ctx.step,
+        )
+
+    def reward_shaping(self, task: TaskInfo) -> Planned[RewardSpec]:
+        return self._plan(
+            "reward_shaping",
+            RewardSpec,
+            prompts.reward_messages(task),
+            check=lambda answer: reward_problems(answer, task),
+            fallback=lambda: self.rules.reward_shaping(task).value,
+        )
+
+    def curriculum(self, task: TaskInfo) -> Planned[Curriculum]:
+        return self._plan(
+            "curriculum",
+            Curriculum,
+            prompts.curriculum_messages(task),
+            check=lambda answer: curriculum_problems(answer, task),
+            fallback=lambda: self.rules.curriculum(task).value,
+        )
+
+    def analyze(self, digest: EpisodeDigest) -> Planned[Analysis]:
+        return self._plan(
+            "analyze",
+            Analysis,
+            prompts.analysis_messages(digest),
+            check=lambda answer: analysis_problems(answer, digest),
+            fallback=lambda: self.rules.analyze(digest).value,
+        )
+
+    # ------------------------------------------------------------------ one call
+
+    def _plan(
+        self,
+        capability: Capability,
+        answer_model: type[T],
+        messages: list[prompts.Message],
+        *,
+        check: Callable[[T], list[str]],
+        fallback: Callable[[], T],
+        step: int | None = None,
+    ) -> Planned[T]:
+        watch = Stopwatch()
+        s = self.settings
+        schema = wire_schema(answer_model)
+        key = cache_key(
+            model=s.model, messages=messages, schema=schema, temperature=s.temperature, seed=s.seed
+        )
+        tally = _Tally()
+        cached = self.cache.get(key, answer_model) if self.cache is not None else None
+        outcome: Outcome = "ok"
+        reason = None
+        if cached is not None:
+            value = cached
+        else:
+            try:
+                value, outcome = self._ask(answer_model, messages, schema, check, tally)
+            except _Fallback as e:
+                value, outcome, reason = fallback(), "fallback", str(e.args[0])[:500]
+                log.info("llm planner %s fell back to rules: %s", capability, reason)
+            else:
+                self._remember(key, value)
+        call = PlannerCall(
+            capability=capability,
+            backend="llm",
+            model=s.model,
+            prompt_hash=prompt_hash(messages),
+            schema_hash=schema_hash(answer_model),
+            latency_ms=watch.ms(),
+            prompt_tokens=tally.prompt_tokens,
+            completion_tokens=tally.completion_tokens,
+            cache_hit=cached is not None,
+            attempts=tally.attempts,
+            outcome=outcome,
+            fallback_reason=reason,
+            requested_at_step=step,
+        )
+        return Planned(value, call)
+
+    def _remember(self, key: str, value: BaseModel) -> None:
+        if self.cache is None:
+            return
+        try:
+            self.cache.put(key, value)
+        except OSError as e:  # a full or read-only disk costs the replay, not the answer
+            log.warning("planner reply cache write failed: %s", e)
+
+    def _ask(
+        self,
+        answer_model: type[T],
+        messages: list[prompts.Message],
+        schema: dict[str, Any],
+        check: Callable[[T], list[str]],
+        tally: _Tally,
+    ) -> tuple[T, Outcome]:
+        reply = self._complete(answer_model.__name__, messages, schema, tally)
+        try:
+            return _parse(reply, answer_model, check), "ok"
+        except _Invalid as e:
+            error = str(e.args[0])
+        again = [
+            *messages,
+            {"role": "assistant", "content": reply.content},
+            prompts.repair_message(error),
+        ]
+        reply = self._complete(answer_model.__name__, again, schema, tally)
+        try:
+            return _parse(reply, answer_model, check), "repaired"
+        except _Invalid as e:
+            raise _Fallback(f"invalid: {e.args[0]}") from None
+
+    # ------------------------------------------------------------------ HTTP
+
+    def _complete(
+        self, name: str, messages: list[prompts.Message], schema: dict[str, Any], tally: _Tally
+    ) -> _Reply:
+        """One answer from the endpoint, with the retries and the JSON-mode downgrade."""
+        s = self.settings
+        json_mode = not self._schema_supported
+        retries = 0
+        while True:
+            self._spend_call()
+            tally.attempts += 1
+            wait: float | None = None
+            try:
+                resp = self._client.post(
+                    self._url, json=self._body(name, messages, schema, json_mode)
+                )
+            except httpx.TimeoutException:
+                reason = "timeout"
+            except (httpx.HTTPError, httpx.InvalidURL) as e:  # refused, reset, bad URL
+                raise _Fallback(f"unreachable: {type(e).__name__}: {e}") from None
+            else:
+                if resp.status_code == 200:
+                    reply = self._read(resp, tally)
+                    if json_mode and self._schema_supported:
+                        log.info("%s lacks json_schema support; using JSON mode", s.base_url)
+                        self._schema_supported = False
+                    return reply
+                if resp.status_code == 400 and not json_mode:
+                    json_mode = True
+                    continue
+                status = resp.status_code
+                if status != 429 and status < 500:
+                    raise _Fallback(f"http_{status}: {_error_text(resp)}")
+                reason = "rate_limited" if status == 429 else f"server_error: {status}"
+                wait = retry_after_s(resp.headers.get("retry-after"))
+            if retries >= s.max_retries:
+                raise _Fallback(reason)
+            if wait is not None and wait > s.max_retry_wait_s:
+                raise _Fallback(
+                    f"retry_after_too_long: {wait:.1f}s > {s.max_retry_wait_s:.1f}s ({reason})"
+                )
+            time.sleep(min(BACKOFF_S * 2**retries, s.max_retry_wait_s) if wait is None else wait)
+            retries += 1
+
+    def _spend_call(self) -> None:
+        s = self.settings
+        with self._lock:
+            if (s.budget_calls is not None and self.calls_used >= s.budget_calls) or (
+                s.budget_tokens is not None and self.tokens_used >= s.budget_tokens
+            ):
+                raise _Fallback("budget")
+            self.calls_used += 1
+
+    def _body(
+        self, name: str, messages: list[prompts.Message], schema: dict[str, Any], json_mode: bool
+    ) -> dict[str, Any]:
+        s = self.settings
+        body: dict[str, Any] = {
+            "model": s.model,
+            "temperature": s.temperature,
+            "max_tokens": s.max_tokens,
+        }
+        if s.seed is not None:
+            body["seed"] = s.seed
+        if json_mode:
+            body["messages"] = prompts.with_schema(messages, schema)
+            body["response_format"] = {"type": "json_object"}
+        else:
+            body["messages"] = messages
+            body["response_format"] = {
+                "type": "json_schema",
+                "json_schema": {"name": name, "strict": True, "schema": schema},
+            }
+        return body
+
+    def _read(self, resp: httpx.Response, tally: _Tally) -> _Reply:
+        try:
+            data = resp.json()
+            choice = data["choices"][0]
+            message = choice["message"]
+            content = message.get("content")
+        except (ValueError, KeyError, IndexError, TypeError, AttributeError):
+            raise _Fallback("bad_response: not a chat completion") from None
+        spent = tally.add_usage(data.get("usage"))
+        with self._lock:
+            self.tokens_used += spent
+        if message.get("refusal"):
+            raise _Fallback(f"refusal: {str(message['refusal'])[:300]}")
+        return _Reply(content if isinstance(content, str) else "", choice.get("finish_reason"))
+
+
+def _parse(reply: _Reply, answer_model: type[T], check: Callable[[T], list[str]]) -> T:
+    if reply.finish_reason == "length":
+        raise _Invalid("the answer was cut off at the token limit; give a shorter answer")
+    text = reply.content.strip()
+    if text.startswith("```"):  # some JSON-mode servers still fence their answer
+        text = text.strip("`").removeprefix("json").strip()
+    try:
+        data = json.loads(text)
+    except ValueError as e:
+        raise _Invalid(f"not valid JSON ({e})") from None
+    try:
+        value = answer_model.model_validate(from_wire(data, answer_model))
+    except WireError as e:
+        raise _Invalid(str(e)) from None
+    except ValidationError as e:
+        raise _Invalid(_validation_text(e)) from None
+    problems = check(value)
+    if problems:
+        raise _Invalid("; ".join(problems[:10]))
+    return value
+
+
+def _validation_text(error: ValidationError) -> str:
+    lines = [
+        f"{'.'.join(str(p) for p in err['loc']) or '(root)'}: {err['msg']}"
+        for err in error.errors()[:10]
+    ]
+    return "; ".join(lines)
+
+
+def _error_text(resp: httpx.Response) -> str:
+    try:
+        message = resp.json()["error"]["message"]
+    except (ValueError, KeyError, TypeError):
+        message = resp.text
+    return str(message)[:200]

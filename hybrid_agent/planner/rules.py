@@ -1,0 +1,350 @@
+"""The offline planner: deterministic rules per environment family and per game.
+
+It is the default backend and the fallback of every other one, so it never fails: each method
+answers for any input, using only the action names and features the input carries (no import of
+``hybrid_agent.envs``). Where a rule needs an action or feature the environment lacks, the rule
+is skipped rather than answered with an unknown name.
+
+Video Pinball facts used below were measured with ``ale.getRAM()`` on ``ALE/VideoPinball-v5``:
+
+- Actions: ``NOOP FIRE UP RIGHT LEFT DOWN UPFIRE RIGHTFIRE LEFTFIRE``. ``LEFT`` raises the left
+  flipper, ``RIGHT`` the right one, ``UP`` both.
+- Launching needs ``DOWN`` (pull the plunger) followed by ``FIRE`` (release); ``FIRE`` alone
+  leaves the ball resting at ``(ball_x, ball_y) == (149, 132)``, where it also waits after a lost
+  life.
+- ``ball_y`` grows downwards (screen coordinates, 27..194); the ball meets the flippers around
+  y = 175..185 and drains past ~190, so "low" is ``ball_y >= 160``. The playfield's middle is at
+  ``ball_x`` ~ 80.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from hybrid_agent.planner.protocol import Capability, Planned, PlannerCall, Stopwatch
+from hybrid_agent.planner.schemas import (
+    AdvanceRule,
+    Analysis,
+    Curriculum,
+    CurriculumStage,
+    EpisodeDigest,
+    PlanningContext,
+    RewardSpec,
+    RewardTerm,
+    Strategy,
+    Suggestion,
+    TaskInfo,
+)
+
+LIFE_LOST_PENALTY = -100.0  # the seed study's best setting for Video Pinball
+PINBALL_REST = (149.0, 132.0)  # ball position while it waits on the plunger
+PINBALL_LOW_Y = 160.0
+PINBALL_MID_X = 80.0
+LAUNCH_HORIZON = 16
+FLIPPER_HORIZON = 8
+DEFAULT_HORIZON = 100
+
+# MountainCar: phi = weight * position. The goal is on the right, so a rising potential towards
+# it gives a dense signal; being potential-based (Ng et al. 1999) it leaves the optimal policy
+# unchanged. The mechanical energy 0.5*v^2 + g*sin(3x) would be the better potential but needs
+# non-linear terms, which the reward vocabulary deliberately doesn't have. Weight 10 makes one
+# step's shaping (|dx| <= 0.07) comparable to the -1 step reward without drowning it.
+MOUNTAINCAR_POSITION_WEIGHT = 10.0
+
+DEFAULT_TOTAL_STEPS = {"atari": 1_000_000, "classic_control": 100_000}
+
+# Names of DQN hyperparameters used in suggestions (hybrid_agent.executor.DQNConfig fields,
+# named as in Stable-Baselines3).
+HP_EPS_END = "exploration_final_eps"
+HP_EPS_FRACTION = "exploration_fraction"
+HP_TARGET_UPDATE = "target_update_interval"
+HP_DOUBLE_DQN = "double_dqn"
+
+
+def game_of(env_id: str) -> str:
+    """``"ALE/VideoPinball-v5"`` -> ``"VideoPinball"``; ``"CartPole-v1"`` -> ``"CartPole"``."""
+    name = env_id.split("/", 1)[-1]
+    return name.rsplit("-v", 1)[0]
+
+
+def family_of(env_id: str) -> str:
+    return "atari" if env_id.startswith("ALE/") else "classic_control"
+
+
+def _known(names: Iterable[str], available: Iterable[str]) -> bool:
+    return set(names) <= set(available)
+
+
+class RulesPlanner:
+    """Deterministic answers for all four capabilities; ``attempts=0`` (no HTTP)."""
+
+    name = "rules"
+
+    def strategy(self, ctx: PlanningContext) -> Planned[Strategy]:
+        watch = Stopwatch()
+        value = rules_strategy(ctx)
+        return Planned(value, self._call("strategy", watch, ctx.step))
+
+    def reward_shaping(self, task: TaskInfo) -> Planned[RewardSpec]:
+        watch = Stopwatch()
+        return Planned(rules_reward_spec(task), self._call("reward_shaping", watch))
+
+    def curriculum(self, task: TaskInfo) -> Planned[Curriculum]:
+        watch = Stopwatch()
+        return Planned(rules_curriculum(task), self._call("curriculum", watch))
+
+    def analyze(self, digest: EpisodeDigest) -> Planned[Analysis]:
+        watch = Stopwatch()
+        return Planned(rules_analysis(digest), self._call("analyze", watch))
+
+    @staticmethod
+    def _call(capability: Capability, watch: Stopwatch, step: int | None = None) -> PlannerCall:
+        return PlannerCall(
+            capability=capability,
+            backend="rules",
+            latency_ms=watch.ms(),
+            attempts=0,
+            requested_at_step=step,
+        )
+
+
+# --------------------------------------------------------------------------- strategy
+
+
+def rules_strategy(ctx: PlanningContext) -> Strategy:
+    if game_of(ctx.env_id) == "VideoPinball":
+        return _pinball_strategy(ctx)
+    if (
+        family_of(ctx.env_id) == "atari"
+        and ctx.event != "periodic"
+        and _known(["FIRE"], ctx.action_names)
+    ):
+        # Many Atari games (Breakout, ...) wait for FIRE after a start or a lost life.
+        return Strategy(
+            action_bias={"FIRE": 1.0},
+            horizon=LAUNCH_HORIZON,
+            rationale="New ball or life: press FIRE to start play.",
+        )
+    # Classic control state changes every step; one bias held for a whole horizon would fight
+    # the executor more often than help it, so the executor acts alone.
+    return Strategy(horizon=DEFAULT_HORIZON, rationale="No rule applies; the executor acts alone.")
+
+
+def _pinball_strategy(ctx: PlanningContext) -> Strategy:
+    f = ctx.features
+    at_rest = (f.get("ball_x"), f.get("ball_y")) == PINBALL_REST
+    if (ctx.event != "periodic" or at_rest) and _known(["DOWN", "FIRE"], ctx.action_names):
+        # The plunger needs DOWN then FIRE; random picks between the two launch within a few
+        # steps whatever the executor's Q-values prefer.
+        return Strategy(
+            allowed_actions=["DOWN", "FIRE"],
+            epsilon=0.5,
+            horizon=LAUNCH_HORIZON,
+            rationale="Ball on the plunger: pull (DOWN) and release (FIRE) to launch.",
+        )
+    ball_y, ball_x = f.get("ball_y"), f.get("ball_x")
+    if ball_y is not None and ball_x is not None and ball_y >= PINBALL_LOW_Y:
+        side = "LEFT" if ball_x < PINBALL_MID_X else "RIGHT"
+        if _known(["UP", side], ctx.action_names):
+            return Strategy(
+                action_bias={"UP": 0.5, side: 0.5},
+                horizon=FLIPPER_HORIZON,
+                rationale=f"Ball low on the {side.lower()}: favour the flippers.",
+            )
+    return Strategy(horizon=DEFAULT_HORIZON, rationale="Ball in play and high: no bias.")
+
+
+# --------------------------------------------------------------------------- reward shaping
+
+
+def rules_reward_spec(task: TaskInfo) -> RewardSpec:
+    game = game_of(task.env_id)
+    if task.family == "atari" and task.has_lives:
+        return RewardSpec(
+            terms=[RewardTerm(signal="life_lost", weight=LIFE_LOST_PENALTY)],
+            rationale="Penalise each lost life by 100 (the seed study's best setting).",
+        )
+    if game == "MountainCar" and "position" in task.features:
+        return _mountaincar_spec(MOUNTAINCAR_POSITION_WEIGHT)
+    return RewardSpec(rationale="The game's own reward is dense enough; no shaping.")
+
+
+def _mountaincar_spec(weight: float) -> RewardSpec:
+    return RewardSpec(
+        terms=[RewardTerm(signal="potential", weight=weight, feature="position")],
+        rationale="Potential-based shaping on position towards the goal (policy-invariant).",
+    )
+
+
+# --------------------------------------------------------------------------- curriculum
+
+
+def rules_curriculum(task: TaskInfo) -> Curriculum:
+    total = task.total_steps or DEFAULT_TOTAL_STEPS[task.family]
+    game = game_of(task.env_id)
+    if game == "MountainCar" and "position" in task.features:
+        return _mountaincar_curriculum(task, total)
+    if game == "CartPole" and "max_episode_steps" in task.env_overrides:
+        return Curriculum(
+            stages=[
+                CurriculumStage(
+                    name="short_episodes",
+                    env_overrides={"max_episode_steps": 200},
+                    budget_steps=_share(total, 0.3),
+                    advance=AdvanceRule(metric="eval_mean_return", threshold=180.0),
+                ),
+                CurriculumStage(
+                    name="full_episodes",
+                    env_overrides={"max_episode_steps": 500},
+                    budget_steps=_rest(total, 0.3),
+                ),
+            ],
+            rationale="Learn to balance for 200 steps first, then for the full 500.",
+        )
+    if task.family == "atari" and "repeat_action_probability" in task.env_overrides:
+        reward = rules_reward_spec(task)
+        return Curriculum(
+            stages=[
+                CurriculumStage(
+                    name="deterministic",
+                    env_overrides={"repeat_action_probability": 0.0},
+                    reward=reward,
+                    budget_steps=_share(total, 0.5),
+                ),
+                CurriculumStage(
+                    name="sticky",
+                    env_overrides={"repeat_action_probability": 0.25},
+                    reward=reward,
+                    budget_steps=_rest(total, 0.5),
+                ),
+            ],
+            rationale="Learn without sticky actions first, then under the v5 default of 0.25.",
+        )
+    return Curriculum(
+        stages=[CurriculumStage(name="full", reward=rules_reward_spec(task), budget_steps=total)],
+        rationale="No staged curriculum known for this environment: one full stage.",
+    )
+
+
+def _mountaincar_curriculum(task: TaskInfo, total: int) -> Curriculum:
+    # Rewards are -1 per step; -180 means the car reaches the flag well before the 200-step cap.
+    advance = AdvanceRule(metric="eval_mean_return", threshold=-180.0)
+    return Curriculum(
+        stages=[
+            CurriculumStage(
+                name="shaped",
+                reward=_mountaincar_spec(MOUNTAINCAR_POSITION_WEIGHT),
+                epsilon=0.3,
+                budget_steps=_share(total, 0.4),
+                advance=advance,
+            ),
+            CurriculumStage(
+                name="less_shaping",
+                reward=_mountaincar_spec(MOUNTAINCAR_POSITION_WEIGHT / 4),
+                epsilon=0.1,
+                budget_steps=_share(total, 0.3),
+                advance=advance,
+            ),
+            CurriculumStage(
+                name="raw",
+                reward=RewardSpec(rationale="The game's own reward only."),
+                budget_steps=_rest(total, 0.7),
+            ),
+        ],
+        rationale="Shaped with more exploration, then less shaping, then the raw reward.",
+    )
+
+
+def _share(total: int, fraction: float) -> int:
+    return max(100, int(total * fraction))
+
+
+def _rest(total: int, used_fraction: float) -> int:
+    return max(100, total - int(total * used_fraction))
+
+
+# --------------------------------------------------------------------------- analysis
+
+
+def rules_analysis(digest: EpisodeDigest) -> Analysis:
+    suggestions: list[Suggestion] = []
+    for kind in dict.fromkeys(f.kind for f in digest.findings):  # first occurrence order
+        s = _suggestion(kind, digest)
+        if s is not None and len(suggestions) < 10:
+            suggestions.append(s)
+    return Analysis(
+        findings=list(digest.findings),
+        suggestions=suggestions,
+        narrative=_narrative(digest, suggestions)[:4000],
+    )
+
+
+def _suggestion(kind: str, digest: EpisodeDigest) -> Suggestion | None:
+    if kind == "action_collapse":
+        return Suggestion(
+            target="hyperparameters",
+            hyperparameters={HP_EPS_END: 0.1, HP_EPS_FRACTION: 0.3},
+            rationale="One action dominates: explore more and for longer.",
+        )
+    if kind == "early_death":
+        if digest.lives_lost:
+            term = RewardTerm(signal="life_lost", weight=LIFE_LOST_PENALTY)
+        else:
+            term = RewardTerm(signal="terminal", weight=-10.0)
+        return Suggestion(
+            target="reward_spec",
+            reward_spec=RewardSpec(terms=[term]),
+            rationale=f"Episodes end early: penalise {term.signal.replace('_', ' ')}.",
+        )
+    if kind == "reward_drought":
+        if game_of(digest.env_id) == "MountainCar" and "position" in digest.features:
+            return Suggestion(
+                target="reward_spec",
+                reward_spec=_mountaincar_spec(MOUNTAINCAR_POSITION_WEIGHT),
+                rationale="No reward for long stretches: add potential shaping on position.",
+            )
+        return Suggestion(
+            target="hyperparameters",
+            hyperparameters={HP_EPS_FRACTION: 0.5},
+            rationale="No reward for long stretches and no progress feature known: explore longer.",
+        )
+    if kind == "loop":
+        return Suggestion(
+            target="strategy",
+            strategy=Strategy(epsilon=0.2, horizon=DEFAULT_HORIZON, rationale="Break the loop."),
+            rationale="The agent repeats itself: inject exploration while acting.",
+        )
+    if kind == "q_overestimation":
+        return Suggestion(
+            target="hyperparameters",
+            hyperparameters={HP_DOUBLE_DQN: True, HP_TARGET_UPDATE: 500},
+            rationale="Q-values exceed realised returns: use double DQN and sync the target often.",
+        )
+    return None  # planner_fallback, strategy_no_effect, below_baseline, other: narrated only
+
+
+_SEVERITY_ORDER = {"critical": 0, "warning": 1, "info": 2}
+
+
+def _narrative(digest: EpisodeDigest, suggestions: list[Suggestion]) -> str:
+    lines = [f"{digest.episodes} episode(s) of {digest.env_id}, {digest.total_steps} steps."]
+    mean = digest.mean_raw_return
+    if mean is not None:
+        lines.append(f"Mean raw return {mean:.1f} over {len(digest.raw_returns)} episode(s).")
+    if digest.baseline_mean_return is not None and mean is not None:
+        rel = "above" if mean >= digest.baseline_mean_return else "below"
+        lines.append(f"That is {rel} the baseline of {digest.baseline_mean_return:.1f}.")
+    if digest.lives_lost:
+        lines.append(f"Lives lost: {digest.lives_lost}.")
+    if digest.planner_fallbacks:
+        lines.append(f"Planner fell back to rules {digest.planner_fallbacks} time(s).")
+    findings = sorted(digest.findings, key=lambda f: _SEVERITY_ORDER[f.severity])
+    if findings:
+        lines.append("Findings:")
+        lines += [f"- [{f.severity}] {f.kind}: {f.summary}" for f in findings]
+    else:
+        lines.append("No failure patterns were detected.")
+    if suggestions:
+        lines.append("Suggestions:")
+        lines += [f"- {s.target}: {s.rationale}" for s in suggestions]
+    return "\n".join(lines)

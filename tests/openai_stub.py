@@ -1,0 +1,211 @@
+"""A scripted OpenAI-compatible chat-completions server for tests (real HTTP on loopback).
+
+Usage::
+
+    from openai_stub import OpenAIStub, Reply, chat_reply
+
+    with OpenAIStub() as stub:                      # uvicorn in a thread, 127.0.0.1, free port
+        stub.script(Reply(status=500), chat_reply({"horizon": 10}))
+        ...  # point a client at stub.base_url ("http://127.0.0.1:PORT/v1")
+        assert len(stub.requests) == 2              # what the server received, in order
+
+or as a pytest fixture, importing it into a test module (pytest finds it by its name)::
+
+    from openai_stub import openai_stub_fixture  # noqa: F401  (registers `openai_stub`)
+
+    def test_x(openai_stub: OpenAIStub) -> None: ...
+
+Each POST to ``.../chat/completions`` takes the next scripted reply; when the script is empty,
+``stub.default`` answers (when set), else a 500 saying the script is exhausted. A reply may also
+be a function of the request body, for servers that must answer whatever is asked.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+import uvicorn
+from pydantic import BaseModel
+from starlette.applications import Starlette
+from starlette.requests import Request
+from starlette.responses import JSONResponse, Response
+from starlette.routing import Route
+
+
+@dataclass(frozen=True)
+class Reply:
+    """One scripted HTTP answer."""
+
+    status: int = 200
+    body: dict[str, Any] | str | None = None  # dict -> JSON; str -> sent as is
+    delay_s: float = 0.0  # wait before answering (for deadline tests)
+    headers: dict[str, str] = field(default_factory=dict)
+
+
+ReplyFn = Callable[[dict[str, Any]], Reply]
+
+
+def chat_reply(
+    content: str | dict[str, Any] | BaseModel | None,
+    *,
+    finish_reason: str = "stop",
+    refusal: str | None = None,
+    prompt_tokens: int = 50,
+    completion_tokens: int = 20,
+    model: str = "stub-model",
+    delay_s: float = 0.0,
+) -> Reply:
+    """A 200 chat.completion whose message content is ``content`` (dicts/models as JSON)."""
+    if isinstance(content, BaseModel):
+        content = content.model_dump_json()
+    elif isinstance(content, dict):
+        content = json.dumps(content)
+    message: dict[str, Any] = {"role": "assistant", "content": content}
+    if refusal is not None:
+        message["refusal"] = refusal
+    body = {
+        "id": "chatcmpl-stub",
+        "object": "chat.completion",
+        "created": int(time.time()),
+        "model": model,
+        "choices": [{"index": 0, "message": message, "finish_reason": finish_reason}],
+        "usage": {
+            "prompt_tokens": prompt_tokens,
+            "completion_tokens": completion_tokens,
+            "total_tokens": prompt_tokens + completion_tokens,
+        },
+    }
+    return Reply(body=body, delay_s=delay_s)
+
+
+def error_reply(status: int, message: str = "error", **headers: str) -> Reply:
+    """An OpenAI-style error body with ``status``; headers as keywords (``Retry_After="1"``)."""
+    body = {"error": {"message": message, "type": "stub_error", "code": status}}
+    return Reply(status, body, headers={k.replace("_", "-"): v for k, v in headers.items()})
+
+
+@dataclass(frozen=True)
+class RecordedRequest:
+    path: str
+    headers: dict[str, str]
+    body: Any  # parsed JSON, or the raw text when it wasn't JSON
+    received_at: float  # time.monotonic() when the request arrived
+
+    @property
+    def response_format(self) -> dict[str, Any] | None:
+        return self.body.get("response_format") if isinstance(self.body, dict) else None
+
+    @property
+    def messages(self) -> list[dict[str, Any]]:
+        return self.body.get("messages", []) if isinstance(self.body, dict) else []
+
+
+class OpenAIStub:
+    """The scripted server. Thread-safe: the test thread scripts, the server thread answers."""
+
+    def __init__(self) -> None:
+        self.requests: list[RecordedRequest] = []
+        self.default: Reply | ReplyFn | None = None
+        self._script: deque[Reply | ReplyFn] = deque()
+        self._lock = threading.Lock()
+        self._server: uvicorn.Server | None = None
+        self._thread: threading.Thread | None = None
+        self.port = 0
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/v1"
+
+    def script(self, *replies: Reply | ReplyFn) -> None:
+        """Append replies, answered in order."""
+        with self._lock:
+            self._script.extend(replies)
+
+    def reset(self) -> None:
+        with self._lock:
+            self._script.clear()
+            self.requests.clear()
+            self.default = None
+
+    @property
+    def pending(self) -> int:
+        """Scripted replies not yet used."""
+        with self._lock:
+            return len(self._script)
+
+    # -------------------------------------------------------------- serving
+
+    async def _chat(self, request: Request) -> Response:
+        raw = await request.body()
+        try:
+            body: Any = json.loads(raw)
+        except ValueError:
+            body = raw.decode(errors="replace")
+        with self._lock:
+            self.requests.append(
+                RecordedRequest(request.url.path, dict(request.headers), body, time.monotonic())
+            )
+            reply = self._script.popleft() if self._script else self.default
+        if reply is None:
+            reply = error_reply(500, "stub script exhausted")
+        elif callable(reply):
+            reply = reply(body if isinstance(body, dict) else {})
+        if reply.delay_s:
+            await asyncio.sleep(reply.delay_s)
+        if isinstance(reply.body, str):
+            return Response(reply.body, reply.status, reply.headers, media_type="application/json")
+        return JSONResponse(reply.body, reply.status, reply.headers)
+
+    def start(self) -> OpenAIStub:
+        route = Route("/{prefix:path}/chat/completions", self._chat, methods=["POST"])
+        app = Starlette(routes=[route])
+        # Bind the socket ourselves so the port is known before the server thread runs.
+        # proto=IPPROTO_TCP, as asyncio needs it to set TCP_NODELAY on accepted connections
+        # (without it, Nagle + delayed ACK add ~40 ms to every reply).
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(("127.0.0.1", 0))
+        self.port = sock.getsockname()[1]
+        # A short graceful shutdown: a test may leave a deliberately slow reply in flight.
+        config = uvicorn.Config(
+            app, log_level="warning", lifespan="off", timeout_graceful_shutdown=1
+        )
+        self._server = uvicorn.Server(config)
+        self._thread = threading.Thread(
+            target=self._server.run, kwargs={"sockets": [sock]}, daemon=True
+        )
+        self._thread.start()
+        deadline = time.monotonic() + 10
+        while not self._server.started:
+            if time.monotonic() > deadline or not self._thread.is_alive():
+                raise RuntimeError("OpenAI stub server did not start")
+            time.sleep(0.005)
+        return self
+
+    def stop(self) -> None:
+        if self._server is not None and self._thread is not None:
+            self._server.should_exit = True
+            self._thread.join(timeout=10)
+        self._server = self._thread = None
+
+    def __enter__(self) -> OpenAIStub:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+@pytest.fixture(name="openai_stub")
+def openai_stub_fixture() -> Iterator[OpenAIStub]:
+    """A fresh, running stub per test."""
+    with OpenAIStub() as stub:
+        yield stub
