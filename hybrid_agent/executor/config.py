@@ -1,0 +1,303 @@
+"""`DQNConfig`: every knob of the executor's learner, bounded and described; presets; loading.
+
+Field names follow Stable-Baselines3 where SB3 has the same knob (`learning_rate`,
+`buffer_size`, `train_freq`, `target_update_interval`, `exploration_final_eps` ...), so a
+config reads the same to anyone who knows SB3 and the benchmarks can map one onto the other.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import os
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from hybrid_agent.planner.schemas import RewardSpec, RewardTerm
+
+NetworkKind = Literal["mlp", "nature_cnn"]
+
+
+class ConfigError(ValueError):
+    """A config that does not validate; the message names every offending field."""
+
+
+class DQNConfig(BaseModel):
+    """Network, replay, learner, exploration, evaluation and speed settings of one DQN run."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # -- network
+    network: NetworkKind = Field(
+        "mlp", description="`mlp` for vector observations, `nature_cnn` for (4, 84, 84) frames."
+    )
+    hidden_sizes: list[Annotated[int, Field(ge=1, le=8192)]] = Field(
+        default_factory=lambda: [256, 256],
+        min_length=1,
+        max_length=4,
+        description="Fully connected layers after the torso (after the convolutions for CNNs).",
+    )
+    dueling: bool = Field(False, description="Separate value and advantage heads.")
+
+    # -- replay and targets
+    buffer_size: int = Field(100_000, ge=1, le=10_000_000, description="Replay capacity.")
+    batch_size: int = Field(32, ge=1, le=4096, description="Transitions per gradient step.")
+    gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount factor.")
+    n_step: int = Field(1, ge=1, le=20, description="Steps of reward summed per target.")
+    double_dqn: bool = Field(True, description="Online net picks the next action, target rates it.")
+
+    # -- optimisation
+    optimizer: Literal["adam", "rmsprop"] = Field("adam", description="Optimizer.")
+    learning_rate: float = Field(1e-4, gt=0.0, le=1.0, description="Optimizer step size.")
+    optimizer_eps: float = Field(
+        1e-8, gt=0.0, le=1.0, description="Denominator epsilon of Adam / RMSprop."
+    )
+    rmsprop_alpha: float = Field(
+        0.99, gt=0.0, lt=1.0, description="RMSprop smoothing constant (ignored by Adam)."
+    )
+    loss: Literal["huber", "mse"] = Field("huber", description="Huber = smooth L1 (delta 1).")
+    max_grad_norm: float | None = Field(
+        10.0, gt=0.0, le=1e6, description="Clip the global gradient norm; null = no clipping."
+    )
+    learning_starts: int = Field(
+        1000, ge=0, le=10_000_000, description="Env steps collected before the first update."
+    )
+    train_freq: int = Field(4, ge=1, le=100_000, description="Env steps between update rounds.")
+    gradient_steps: int = Field(1, ge=1, le=10_000, description="Gradient steps per round.")
+    target_update_interval: int = Field(
+        1000, ge=1, le=10_000_000, description="Env steps between target-network updates."
+    )
+    tau: float = Field(
+        1.0,
+        gt=0.0,
+        le=1.0,
+        description="Target update `target = tau*online + (1-tau)*target`; 1 = hard copy.",
+    )
+
+    # -- exploration
+    exploration: Literal["epsilon", "boltzmann"] = Field(
+        "epsilon", description="Epsilon-greedy or Boltzmann (softmax over Q / temperature)."
+    )
+    exploration_initial_eps: float = Field(1.0, ge=0.0, le=1.0, description="Epsilon at step 0.")
+    exploration_final_eps: float = Field(0.05, ge=0.0, le=1.0, description="Epsilon at the end.")
+    exploration_steps: int | None = Field(
+        None,
+        ge=0,
+        le=100_000_000,
+        description="Env steps of the linear decay; null = `exploration_fraction` of the "
+        "first `learn` call's steps.",
+    )
+    exploration_fraction: float = Field(
+        0.1, gt=0.0, le=1.0, description="Used when `exploration_steps` is null."
+    )
+    boltzmann_initial_tau: float = Field(
+        1.0, gt=0.0, le=1e6, description="Boltzmann temperature at step 0."
+    )
+    boltzmann_final_tau: float = Field(
+        0.01, gt=0.0, le=1e6, description="Boltzmann temperature after the decay."
+    )
+
+    # -- evaluation, checkpoints, logging
+    eval_every: int = Field(
+        0, ge=0, le=100_000_000, description="Env steps between evaluations; 0 = never."
+    )
+    eval_episodes: int = Field(10, ge=1, le=1000, description="Episodes per evaluation.")
+    eval_epsilon: float | None = Field(
+        None, ge=0.0, le=1.0, description="Epsilon while evaluating; null = 0.05 Atari, 0 else."
+    )
+    checkpoint_every: int = Field(
+        0, ge=0, le=100_000_000, description="Env steps between checkpoints; 0 = never."
+    )
+    checkpoint_replay: bool = Field(
+        True, description="Checkpoints include the replay (`replay.npz`) for an exact resume."
+    )
+    log_every: int = Field(1000, ge=1, le=10_000_000, description="Env steps between metrics.")
+
+    # -- speed
+    torch_threads: int | None = Field(
+        None, ge=1, le=256, description="torch intra-op threads; null = leave torch's setting."
+    )
+    bf16: bool = Field(
+        False, description="bfloat16 autocast for the convolutions (heads and loss stay fp32)."
+    )
+    channels_last: bool = Field(False, description="channels_last memory format for the CNN.")
+
+    # -- reward shaping applied to the training env (raw game return is reported separately)
+    reward_spec: RewardSpec | None = Field(
+        None, description="Default shaping of this config; `DQN(reward_spec=...)` replaces it."
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> DQNConfig:
+        if self.batch_size > self.buffer_size:
+            raise ValueError(
+                f"batch_size ({self.batch_size}) must not exceed buffer_size ({self.buffer_size})"
+            )
+        return self
+
+    def exploration_horizon(self, total_steps: int) -> int:
+        """Length of the exploration decay in env steps, for a first `learn(total_steps)`."""
+        if self.exploration_steps is not None:
+            return self.exploration_steps
+        return max(1, round(self.exploration_fraction * total_steps))
+
+
+# --------------------------------------------------------------------------- presets
+
+# RL-Zoo's CartPole recipe (target synced every round, 128 gradient steps per 256 env steps)
+# with a 64x64 MLP and 3-step returns: in our sweeps every seed of 0-9 reached the greedy
+# 20-episode eval mean >= 475 by 24k steps (median 16k); the smaller net makes each update
+# about 2.5x cheaper than RL-Zoo's 256x256 at no cost in steps.
+_CARTPOLE = DQNConfig(
+    network="mlp",
+    hidden_sizes=[64, 64],
+    n_step=3,
+    optimizer="adam",
+    learning_rate=2.3e-3,
+    batch_size=64,
+    buffer_size=100_000,
+    learning_starts=1000,
+    gamma=0.99,
+    target_update_interval=10,
+    train_freq=256,
+    gradient_steps=128,
+    exploration_initial_eps=1.0,
+    exploration_final_eps=0.04,
+    exploration_steps=8000,
+    max_grad_norm=10.0,
+    eval_every=2000,
+    eval_episodes=20,
+    eval_epsilon=0.0,
+    log_every=1000,
+    torch_threads=1,  # a 64-wide MLP gains nothing from more threads; spinning ones hurt
+)
+
+# The project's seed study (DESIGN.md): dueling Nature CNN, RMSprop 2.5e-4, eps 1 -> 0.1 over
+# 50k, learning from 10k, hard target sync every 1k, smooth L1, clipping, life-loss -100 (as a
+# RewardSpec), no reward clipping.
+_VIDEOPINBALL = DQNConfig(
+    network="nature_cnn",
+    hidden_sizes=[512],
+    dueling=True,
+    buffer_size=100_000,
+    batch_size=32,
+    optimizer="rmsprop",
+    learning_rate=2.5e-4,
+    gamma=0.99,
+    exploration_initial_eps=1.0,
+    exploration_final_eps=0.1,
+    exploration_steps=50_000,
+    learning_starts=10_000,
+    train_freq=4,
+    gradient_steps=1,
+    target_update_interval=1000,
+    loss="huber",
+    max_grad_norm=10.0,
+    eval_every=50_000,
+    eval_episodes=10,
+    eval_epsilon=0.05,
+    checkpoint_every=50_000,
+    log_every=1000,
+    bf16=True,
+    channels_last=True,
+    reward_spec=RewardSpec(
+        terms=[RewardTerm(signal="life_lost", weight=-100.0)],
+        rationale="Seed study: a lost ball costs 100 points of training signal.",
+    ),
+)
+
+PRESETS: dict[str, DQNConfig] = {"cartpole": _CARTPOLE, "videopinball": _VIDEOPINBALL}
+PRESET_ENVS: dict[str, str] = {"cartpole": "CartPole-v1", "videopinball": "ALE/VideoPinball-v5"}
+
+
+def get_preset(name: str) -> DQNConfig:
+    """The named preset (`cartpole`, `videopinball`); its env id is `PRESET_ENVS[name]`.
+
+    The preset's reward shaping, if any, is its `reward_spec` field.
+    """
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ConfigError(
+            f"preset: unknown preset {name!r}; choose from {sorted(PRESETS)}"
+        ) from None
+
+
+# --------------------------------------------------------------------------- loading
+
+ConfigSource = str | os.PathLike[str] | Mapping[str, Any] | DQNConfig
+
+
+def load_config(source: ConfigSource, /, **overrides: Any) -> DQNConfig:
+    """Build a `DQNConfig` from a JSON/TOML file, a mapping or a config, plus overrides.
+
+    A mapping (or file) may name a `"preset"` to start from; its other keys replace the
+    preset's values, and `overrides` replace those. Raises `ConfigError` naming each unknown
+    or out-of-range field.
+    """
+    if isinstance(source, DQNConfig):
+        values: dict[str, Any] = source.model_dump()
+    elif isinstance(source, Mapping):
+        values = dict(source)
+    else:
+        values = read_config_file(Path(source))
+    preset = values.pop("preset", None)
+    if preset is not None:
+        values = {**get_preset(str(preset)).model_dump(), **values}
+    values.update(overrides)
+    try:
+        return DQNConfig.model_validate(values)
+    except ValidationError as error:
+        raise ConfigError(_readable(error)) from None
+
+
+def parse_assignments(assignments: list[str]) -> dict[str, Any]:
+    """`["lr=1e-3", "hidden_sizes=[64,64]"]` -> dict; values are JSON where they parse."""
+    out: dict[str, Any] = {}
+    for item in assignments:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip()] = raw  # a bare word such as `rmsprop`
+    return out
+
+
+def read_config_file(path: Path) -> dict[str, Any]:
+    """The table of a JSON or TOML config file (not validated yet)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as error:
+        raise ConfigError(f"config file {path}: {error.strerror}") from None
+    try:
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as error:
+        kind = "TOML" if path.suffix == ".toml" else "JSON"
+        raise ConfigError(f"config file {path}: not valid {kind}: {error}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: the top level must be a table/object")
+    return data
+
+
+def _readable(error: ValidationError) -> str:
+    """One line per problem, each starting with the dotted field name."""
+    known = list(DQNConfig.model_fields)
+    lines = []
+    for problem in error.errors():
+        loc = problem["loc"]
+        field = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in loc).replace(".[", "[")
+        if problem["type"] == "extra_forbidden":
+            close = difflib.get_close_matches(str(loc[-1]), known, n=1) if len(loc) == 1 else []
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            lines.append(f"{field}: unknown field{hint}")
+        else:
+            given = problem.get("input")
+            shown = "" if isinstance(given, dict) else f" (got {given!r})"
+            lines.append(f"{field or 'config'}: {problem['msg']}{shown}")
+    return "invalid DQN config: " + "; ".join(lines)

@@ -1,0 +1,283 @@
+"""`Executor`: picks an action every step from named Q-networks ("skills"), under a `Strategy`.
+
+Acting only; learning lives in `DQN`. A strategy is applied exactly as DESIGN.md says:
+
+    q' = q + beta * bias * std(q)        (bias[a] = strategy.action_bias[name of a], else 0;
+                                          std is the population std of this step's q)
+    q'[a] = -inf for a not in strategy.allowed_actions
+    epsilon-greedy with strategy.epsilon if given, else with `explore`; random actions are drawn
+    uniformly from the allowed actions only.
+
+A strategy that names an unknown skill or action raises `ValueError` (naming the field) the
+first time it is used: strategies reach the executor after `Strategy.problems()` has been
+checked by the agent loop or the API, so an unknown name here is a bug to surface, not to hide.
+
+Each strategy is compiled once into index arrays (bias vector, mask, allowed indices) and
+cached by object identity, so the per-step cost is one forward pass and a few numpy ops on an
+`n_actions`-long vector. Not thread-safe: one executor per acting thread.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+from hybrid_agent.planner.schemas import Strategy
+
+_PLAN_CACHE_SIZE = 64
+
+
+@dataclass(frozen=True, slots=True)
+class ActResult:
+    """One decision. `q_values` are the acting network's raw Q-values (before bias or mask)."""
+
+    action: int
+    q_values: np.ndarray
+    skill: str
+    epsilon: float  # the exploration probability that applied to this step
+    explored: bool  # the action was drawn at random (or sampled off the argmax, Boltzmann)
+
+
+@dataclass(frozen=True, slots=True)
+class _Plan:
+    """A strategy compiled against this executor's action names and skills."""
+
+    strategy: Strategy | None  # held so that the id() used as cache key stays taken
+    skill: str
+    network: nn.Module
+    obs_shape: tuple[int, ...] | None
+    bias: np.ndarray | None  # beta * bias, float32, multiplied by std(q) each step
+    mask: np.ndarray | None  # 0 where allowed, -inf elsewhere, float32
+    allowed: np.ndarray  # allowed action indices, int64
+    epsilon: float | None
+
+
+class Executor:
+    """Acts with one of several named Q-networks, applying a planner's `Strategy`."""
+
+    def __init__(
+        self,
+        *,
+        networks: Mapping[str, nn.Module],
+        action_names: Sequence[str],
+        default: str = "default",
+        beta: float = 1.0,
+        seed: int = 0,
+    ) -> None:
+        if default not in networks:
+            raise ValueError(f"default: no network named {default!r} in {sorted(networks)}")
+        if len(set(action_names)) != len(action_names) or not action_names:
+            raise ValueError(f"action_names: must be unique and non-empty, got {action_names}")
+        if not (0.0 <= beta <= 100.0):
+            raise ValueError(f"beta: must be in [0, 100], got {beta}")
+        self.action_names = list(action_names)
+        self.default = default
+        self.beta = float(beta)
+        self._index = {name: i for i, name in enumerate(self.action_names)}
+        self._all = np.arange(len(self.action_names), dtype=np.int64)
+        self._rng = np.random.default_rng(seed)
+        self._networks: dict[str, nn.Module] = {}
+        self._plans: OrderedDict[int, _Plan] = OrderedDict()
+        for name, network in networks.items():
+            self.add_skill(name, network)
+
+    # -- skills --------------------------------------------------------------------------------
+
+    @property
+    def skills(self) -> list[str]:
+        return list(self._networks)
+
+    @property
+    def networks(self) -> dict[str, nn.Module]:
+        return dict(self._networks)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def rng_state(self) -> dict[str, Any]:
+        """The exploration RNG's state (JSON-serialisable), for exact resume."""
+        return dict(self._rng.bit_generator.state)
+
+    @rng_state.setter
+    def rng_state(self, state: dict[str, Any]) -> None:
+        self._rng.bit_generator.state = state
+
+    def add_skill(self, name: str, network: nn.Module) -> None:
+        """Add (or replace) the network acting for skill `name`."""
+        n_actions = getattr(network, "n_actions", len(self.action_names))
+        if n_actions != len(self.action_names):
+            raise ValueError(
+                f"network {name!r}: has {n_actions} actions, this executor has "
+                f"{len(self.action_names)} ({self.action_names})"
+            )
+        self._networks[name] = network
+        self._plans.clear()  # compiled plans hold networks
+
+    # -- acting --------------------------------------------------------------------------------
+
+    def act(
+        self,
+        obs: npt.ArrayLike,
+        strategy: Strategy | None = None,
+        explore: float | None = None,
+        *,
+        temperature: float | None = None,
+    ) -> ActResult:
+        """Pick an action for one observation.
+
+        Args:
+            obs: One observation, shaped like the env's (no batch dimension).
+            strategy: The planner's direction; None = plain (epsilon-)greedy with the default.
+            explore: Epsilon when the strategy sets none (None = 0, greedy).
+            temperature: Boltzmann temperature: sample from softmax(q' / temperature) instead
+                of taking the argmax, when no epsilon applies (strategy.epsilon overrides it).
+        """
+        plan = self._plan(strategy)
+        q = self._q_one(plan, obs)
+        epsilon = plan.epsilon if plan.epsilon is not None else _probability(explore)
+        if epsilon > 0.0 and self._rng.random() < epsilon:
+            action = int(plan.allowed[self._rng.integers(plan.allowed.size)])
+            return ActResult(action, q, plan.skill, epsilon, True)
+        scores = self._scores(q, plan)
+        greedy = int(scores.argmax())
+        if temperature is None or plan.epsilon is not None:
+            return ActResult(greedy, q, plan.skill, epsilon, False)
+        action = self._boltzmann(scores, temperature)
+        return ActResult(action, q, plan.skill, epsilon, action != greedy)
+
+    def select(
+        self, obs: npt.ArrayLike, *, epsilon: float = 0.0, temperature: float | None = None
+    ) -> int:
+        """Training's lean path: default skill, no strategy, no forward pass when exploring."""
+        if epsilon > 0.0 and self._rng.random() < epsilon:
+            return int(self._rng.integers(self._all.size))
+        q = self._q_one(self._plan(None), obs)
+        return int(q.argmax()) if temperature is None else self._boltzmann(q, temperature)
+
+    def act_batch(
+        self,
+        obs: npt.ArrayLike,
+        strategy: Strategy | None = None,
+        explore: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Actions (B,) int64 and raw Q-values (B, n_actions) for a batch of observations."""
+        plan = self._plan(strategy)
+        batch = _as_array(obs)
+        if plan.obs_shape is not None and batch.shape[1:] != plan.obs_shape:
+            raise ValueError(f"obs: expected shape (B, {plan.obs_shape}), got {batch.shape}")
+        with torch.inference_mode():
+            q = plan.network(torch.from_numpy(batch)).numpy()
+        scores = q
+        if plan.bias is not None:
+            scores = scores + plan.bias * q.std(axis=1, keepdims=True)
+        if plan.mask is not None:
+            scores = scores + plan.mask
+        actions = scores.argmax(axis=1)
+        epsilon = plan.epsilon if plan.epsilon is not None else _probability(explore)
+        if epsilon > 0.0:
+            explored = self._rng.random(actions.size) < epsilon
+            randoms = plan.allowed[self._rng.integers(plan.allowed.size, size=actions.size)]
+            actions = np.where(explored, randoms, actions)
+        return actions.astype(np.int64, copy=False), q
+
+    def q_values(self, obs: npt.ArrayLike, skill: str | None = None) -> np.ndarray:
+        """Raw Q-values (n_actions,) of one observation under `skill` (None = default)."""
+        strategy = None if skill is None or skill == self.default else Strategy(skill=skill)
+        return self._q_one(self._plan(strategy), obs)
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _q_one(self, plan: _Plan, obs: npt.ArrayLike) -> np.ndarray:
+        array = _as_array(obs)
+        if plan.obs_shape is not None and array.shape != plan.obs_shape:
+            raise ValueError(f"obs: expected shape {plan.obs_shape}, got {array.shape}")
+        with torch.inference_mode():
+            return plan.network(torch.from_numpy(array).unsqueeze(0))[0].numpy()
+
+    def _scores(self, q: np.ndarray, plan: _Plan) -> np.ndarray:
+        scores = q
+        if plan.bias is not None:
+            scores = scores + plan.bias * q.std()
+        if plan.mask is not None:
+            scores = scores + plan.mask
+        return scores
+
+    def _boltzmann(self, scores: np.ndarray, temperature: float) -> int:
+        if not temperature > 0.0:
+            raise ValueError(f"temperature: must be > 0, got {temperature}")
+        weights = np.exp((scores - scores.max()) / temperature)  # exp(-inf) = 0 for masked
+        cumulative = np.cumsum(weights)
+        return int(np.searchsorted(cumulative, self._rng.random() * cumulative[-1], side="right"))
+
+    def _plan(self, strategy: Strategy | None) -> _Plan:
+        key = id(strategy)
+        plan = self._plans.get(key)
+        if plan is not None and plan.strategy is strategy:
+            return plan
+        plan = self._compile(strategy)
+        self._plans[key] = plan
+        if len(self._plans) > _PLAN_CACHE_SIZE:
+            self._plans.popitem(last=False)
+        return plan
+
+    def _compile(self, strategy: Strategy | None) -> _Plan:
+        skill = self.default if strategy is None or strategy.skill is None else strategy.skill
+        if skill not in self._networks:
+            raise ValueError(f"strategy.skill: unknown skill {skill!r}; known: {self.skills}")
+        network = self._networks[skill]
+        shape = getattr(network, "obs_shape", None)
+        bias = mask = None
+        allowed = self._all
+        if strategy is not None and strategy.action_bias:
+            bias = np.zeros(self.n_actions, dtype=np.float32)
+            for name, value in strategy.action_bias.items():
+                bias[self._action("strategy.action_bias", name)] = self.beta * value
+        if strategy is not None and strategy.allowed_actions is not None:
+            names = strategy.allowed_actions
+            indices = {self._action("strategy.allowed_actions", name) for name in names}
+            allowed = np.array(sorted(indices), dtype=np.int64)
+            mask = np.full(self.n_actions, -np.inf, dtype=np.float32)
+            mask[allowed] = 0.0
+        return _Plan(
+            strategy=strategy,
+            skill=skill,
+            network=network,
+            obs_shape=tuple(shape) if shape is not None else None,
+            bias=bias,
+            mask=mask,
+            allowed=allowed,
+            epsilon=strategy.epsilon if strategy is not None else None,
+        )
+
+    def _action(self, field: str, name: str) -> int:
+        try:
+            return self._index[name]
+        except KeyError:
+            raise ValueError(
+                f"{field}: unknown action {name!r}; actions: {self.action_names}"
+            ) from None
+
+
+def _probability(explore: float | None) -> float:
+    if explore is None:
+        return 0.0
+    value = float(explore)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"explore: must be in [0, 1], got {explore}")
+    return value
+
+
+def _as_array(obs: npt.ArrayLike) -> np.ndarray:
+    array = np.ascontiguousarray(obs)
+    if not array.flags.writeable:  # torch.from_numpy warns on read-only memory
+        array = array.copy()
+    return array

@@ -1,0 +1,123 @@
+"""The DQN update: online and target networks, optimizer, loss, target maintenance."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hybrid_agent.executor.config import DQNConfig
+from hybrid_agent.executor.replay import ReplaySample
+
+
+@dataclass(slots=True)
+class UpdateStats:
+    """Sums over the updates of one logging interval, for the metrics means."""
+
+    updates: int = 0
+    loss: float = 0.0
+    q_mean: float = 0.0
+    grad_norm: float = 0.0
+
+    def add(self, loss: float, q_mean: float, grad_norm: float) -> None:
+        self.updates += 1
+        self.loss += loss
+        self.q_mean += q_mean
+        self.grad_norm += grad_norm
+
+    def means(self) -> dict[str, float | None]:
+        n = self.updates
+        return {
+            "train/loss": self.loss / n if n else None,
+            "train/q_mean": self.q_mean / n if n else None,
+            "train/grad_norm": self.grad_norm / n if n else None,
+        }
+
+
+class FusedRMSprop(torch.optim.Adam):
+    """RMSprop (no momentum, not centred) computed by the fused Adam kernel: one pass over
+    all parameters instead of torch RMSprop's five (the Video Pinball net's 1.7M weights make
+    the optimizer a fifth of an update otherwise).
+
+    With beta1 = 0 Adam's step is `lr * g / (sqrt(v / c2) + eps)`, `c2 = 1 - alpha**t`, and
+    its `v` follows RMSprop's recursion `v = alpha * v + (1 - alpha) * g**2` exactly. Running
+    it with `lr / sqrt(c2)` and `eps / sqrt(c2)` cancels the bias correction:
+    `(lr / s) * g / (sqrt(v) / s + eps / s) = lr * g / (sqrt(v) + eps)`, RMSprop's step.
+    """
+
+    def __init__(self, params: list[nn.Parameter], *, lr: float, alpha: float, eps: float) -> None:
+        super().__init__(params, lr=lr, betas=(0.0, alpha), eps=eps, fused=True)
+        self.rmsprop_lr, self.rmsprop_eps, self.alpha = lr, eps, alpha
+
+    @torch.no_grad()
+    def step(self, closure: None = None) -> None:  # type: ignore[override]
+        group = self.param_groups[0]
+        state = self.state.get(group["params"][0], {})
+        t = int(state["step"]) + 1 if "step" in state else 1
+        root = math.sqrt(1.0 - self.alpha**t)
+        group["lr"], group["eps"] = self.rmsprop_lr / root, self.rmsprop_eps / root
+        super().step()
+
+
+def make_optimizer(config: DQNConfig, params: list[nn.Parameter]) -> torch.optim.Optimizer:
+    # Fused kernels: one pass over all parameters. Small nets are dominated by per-tensor
+    # dispatch (fused Adam is 4x faster on the CartPole MLP), big ones by memory traffic.
+    if config.optimizer == "rmsprop":
+        return FusedRMSprop(
+            params, lr=config.learning_rate, alpha=config.rmsprop_alpha, eps=config.optimizer_eps
+        )
+    return torch.optim.Adam(params, lr=config.learning_rate, eps=config.optimizer_eps, fused=True)
+
+
+class Learner:
+    """Double-DQN (by default) regression of `Q(s, a)` onto n-step targets from the replay."""
+
+    def __init__(self, *, config: DQNConfig, online: nn.Module, target: nn.Module) -> None:
+        self.config = config
+        self.online = online
+        self.target = target
+        self.target.load_state_dict(online.state_dict())
+        self.target.requires_grad_(False)
+        self.params = [p for p in online.parameters() if p.requires_grad]
+        self.optimizer = make_optimizer(config, self.params)
+        self.loss_fn = F.smooth_l1_loss if config.loss == "huber" else F.mse_loss
+        self.max_grad_norm = config.max_grad_norm or float("inf")
+        self.mixed_precision = config.bf16 and config.network == "nature_cnn"
+        self.n_updates = 0
+
+    def update(self, batch: ReplaySample) -> tuple[float, float, float]:
+        """One gradient step; returns (loss, mean Q of the taken actions, gradient norm)."""
+        obs, next_obs = torch.from_numpy(batch.obs), torch.from_numpy(batch.next_obs)
+        actions = torch.from_numpy(batch.actions).unsqueeze(1)
+        returns, discounts = torch.from_numpy(batch.returns), torch.from_numpy(batch.discounts)
+        # One autocast region for all forwards: the online weights are cast to bf16 once.
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.mixed_precision):
+            with torch.no_grad():
+                next_q_target = self.target(next_obs)
+                chooser = self.online(next_obs) if self.config.double_dqn else next_q_target
+                next_actions = chooser.argmax(dim=1, keepdim=True)
+                targets = returns + discounts * next_q_target.gather(1, next_actions).squeeze(1)
+            q = self.online(obs).gather(1, actions).squeeze(1)
+        loss = self.loss_fn(q, targets)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grads = [p.grad for p in self.params if p.grad is not None]
+        grad_norm = nn.utils.get_total_norm(grads)
+        if grad_norm > self.max_grad_norm:  # clip_grad_norm_ would rescale even when below
+            nn.utils.clip_grads_with_norm_(self.params, self.max_grad_norm, grad_norm)
+        self.optimizer.step()
+        self.n_updates += 1
+        return loss.item(), q.detach().mean().item(), grad_norm.item()
+
+    @torch.no_grad()
+    def update_target(self) -> None:
+        """`target = tau * online + (1 - tau) * target` (a plain copy for tau = 1)."""
+        tau = self.config.tau
+        for t, o in zip(self.target.parameters(), self.online.parameters(), strict=True):
+            if tau == 1.0:
+                t.copy_(o)
+            else:
+                t.lerp_(o, tau)
