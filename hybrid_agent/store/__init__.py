@@ -1,0 +1,47 @@
+"""The store: SQL metadata through SQLAlchemy 2 (Alembic migrations), arrays and videos as files.
+
+Open it with ``open_store(settings)``; repositories take the :class:`Store`::
+
+    store = open_store(get_settings())
+    EpisodeRepository(store).load_record(episode_id)
+    ModelRegistry(store).get("cartpole-dqn")
+"""
+
+from hybrid_agent.store.artifacts import Artifacts, read_npz, write_npz
+from hybrid_agent.store.db import Store, migrate, open_store
+from hybrid_agent.store.episodes import EpisodeRepository, VideoFile
+from hybrid_agent.store.models import (
+    AnalysisRow,
+    Base,
+    EpisodeRow,
+    JobEventRow,
+    JobRow,
+    ModelRow,
+    PlannerCallRow,
+    StrategyChangeRow,
+    new_id,
+    utcnow,
+)
+from hybrid_agent.store.models_registry import ModelRegistry
+
+__all__ = [
+    "AnalysisRow",
+    "Artifacts",
+    "Base",
+    "EpisodeRepository",
+    "EpisodeRow",
+    "JobEventRow",
+    "JobRow",
+    "ModelRegistry",
+    "ModelRow",
+    "PlannerCallRow",
+    "Store",
+    "StrategyChangeRow",
+    "VideoFile",
+    "migrate",
+    "new_id",
+    "open_store",
+    "read_npz",
+    "utcnow",
+    "write_npz",
+]

@@ -1,0 +1,160 @@
+"""The app factory: ``create_app(settings)`` builds the FastAPI app with its lifespan.
+
+The lifespan opens the store (running migrations), marks episodes a previous run left behind
+as failed and deletes orphaned artifacts, registers the shipped and ``models_dir`` executors,
+starts the episode runner (a thread pool: episodes never run on the event loop) and the session
+manager, then enters the hooks listed in ``api.routers.LIFESPANS``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import logging
+from collections.abc import AsyncIterator
+from contextlib import AsyncExitStack, asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.routing import APIRoute
+
+import hybrid_agent
+from api.auth import APIKeyMiddleware, document_api_keys
+from api.errors import install_error_handlers
+from api.executors import ExecutorCache
+from api.metrics import Metrics
+from api.middleware import BodyLimitMiddleware, MetricsMiddleware
+from api.routers import LIFESPANS, ROUTERS, system
+from api.routers.sessions import ActFastPath
+from api.runner import EpisodeRunner
+from api.session_manager import SessionManager
+from hybrid_agent.config import Settings, get_settings
+from hybrid_agent.store import EpisodeRepository, ModelRegistry, open_store
+from hybrid_agent.store.episodes import new_owner
+from hybrid_agent.store.models_registry import SHIPPED_MODELS_DIR
+
+log = logging.getLogger(__name__)
+VIDEO_PINBALL = "ALE/VideoPinball-v5"
+
+
+def _operation_id(route: APIRoute) -> str:
+    # Stable operation ids for generated clients: the route's name (unique per app).
+    return route.name
+
+
+def register_models(registry: ModelRegistry, settings: Settings) -> list[str]:
+    """Register the shipped executors and every checkpoint under ``settings.models_dir``."""
+    names: list[str] = []
+    for directory, source in ((SHIPPED_MODELS_DIR, "shipped"), (settings.models_dir, "models_dir")):
+        registered, problems = registry.sync_directory(directory, source=source)
+        names += registered
+        for problem in problems:
+            log.warning("model not registered: %s", problem)
+    return names
+
+
+async def _expire_sessions(sessions: SessionManager, metrics: Metrics) -> None:
+    while True:
+        await asyncio.sleep(min(30.0, sessions.ttl_s / 2))
+        if sessions.expire():
+            metrics.sessions_open.set(len(sessions))
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    if settings.torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
+    store = open_store(settings)
+    app.state.store = store
+    owner = new_owner()
+    failed, removed = EpisodeRepository(store).recover(owner=owner)
+    if failed or removed:
+        log.info("recovered: %d interrupted episodes failed, %d orphans removed", failed, removed)
+    registry = ModelRegistry(store)
+    names = register_models(registry, settings)
+    log.info("executors registered: %s", ", ".join(names) or "none")
+    if registry.default_for(VIDEO_PINBALL) is None:
+        log.info(
+            "no %s executor is registered: its episodes and sessions use an untrained one "
+            "(reported as untrained: true)",
+            VIDEO_PINBALL,
+        )
+    app.state.executors = executors = ExecutorCache(registry)
+    app.state.runner = runner = EpisodeRunner(
+        store=store,
+        settings=settings,
+        executors=executors,
+        metrics=app.state.metrics,
+        owner=owner,
+        workers=app.state.episode_workers,
+    )
+    app.state.sessions = sessions = SessionManager(
+        ttl_s=app.state.session_ttl_s, max_sessions=app.state.max_sessions
+    )
+    expiry = asyncio.create_task(_expire_sessions(sessions, app.state.metrics))
+    try:
+        async with AsyncExitStack() as hooks:
+            for hook in LIFESPANS:
+                await hooks.enter_async_context(hook(app))
+            # Everything loaded so far (torch, models, routes) lives as long as the process:
+            # moving it out of the collector's reach turns a ~60 ms full collection, which
+            # would land on some request's latency, into a short one.
+            gc.collect()
+            gc.freeze()
+            app.state.ready = True
+            yield
+            app.state.ready = False
+    finally:
+        app.state.ready = False
+        expiry.cancel()
+        sessions.close_all()
+        await asyncio.to_thread(runner.stop)
+        store.close()
+
+
+def create_app(
+    settings: Settings | None = None,
+    *,
+    episode_workers: int = 2,
+    session_ttl_s: float = 900.0,
+    max_sessions: int = 256,
+    act_fast_path: bool = True,
+) -> FastAPI:
+    """The service; ``settings`` default to :func:`hybrid_agent.config.get_settings`.
+
+    ``episode_workers`` threads run accepted episodes (the rest wait, ``queued``); sessions
+    idle for ``session_ttl_s`` are closed, and at most ``max_sessions`` may be open.
+    ``act_fast_path`` serves the act route without FastAPI's routing (same code, less CPU).
+    """
+    settings = settings or get_settings()
+    app = FastAPI(
+        title="hybrid_agent",
+        version=hybrid_agent.__version__,
+        description=(
+            "A DQN executor acts on every step; a planner (rules or an OpenAI-compatible LLM) "
+            "is consulted every N steps. Errors are RFC 9457 application/problem+json."
+        ),
+        lifespan=_lifespan,
+        generate_unique_id_function=_operation_id,
+    )
+    app.state.settings = settings
+    app.state.metrics = metrics = Metrics()
+    app.state.ready = False
+    app.state.episode_workers = episode_workers
+    app.state.session_ttl_s = session_ttl_s
+    app.state.max_sessions = max_sessions
+    install_error_handlers(app)
+    for router in ROUTERS:
+        app.include_router(router)
+    app.include_router(system.router)
+    document_api_keys(app)
+    # Added last = outermost: keys are checked and the size limit answers before anything
+    # reads the body, and the latency histogram includes everything.
+    if act_fast_path:
+        app.add_middleware(ActFastPath)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(APIKeyMiddleware, settings=settings)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    return app

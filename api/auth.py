@@ -1,0 +1,103 @@
+"""API keys: when ``settings.api_keys`` is non-empty every ``/v1`` route needs ``X-API-Key``.
+
+The check is a pure ASGI middleware rather than a route dependency: it covers every ``/v1``
+router (including ones added later to ``api.routers.ROUTERS``) and costs one header scan instead
+of a dependency resolution per request on the act path. :func:`document_api_keys` adds the
+scheme to the OpenAPI document. System routes (``/livez``, ``/readyz``, ``/metrics``) and the
+docs stay open.
+
+Without keys the service is open, which is why ``hybrid-agent serve`` then refuses to bind
+anything but a loopback address (:func:`check_bind`).
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from api.errors import ProblemError
+from hybrid_agent.config import Settings
+
+API_KEY_HEADER = "X-API-Key"
+PROTECTED_PREFIX = "/v1/"
+_HEADER = API_KEY_HEADER.lower().encode()
+
+
+def key_matches(given: bytes, settings: Settings) -> bool:
+    # compare_digest against every key, without stopping early, so timing says nothing.
+    matches = [
+        hmac.compare_digest(given, key.get_secret_value().encode()) for key in settings.api_keys
+    ]
+    return any(matches)
+
+
+class APIKeyMiddleware:
+    def __init__(self, app: ASGIApp, *, settings: Settings) -> None:
+        self.app = app
+        self.settings = settings
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            scope["type"] == "http"
+            and self.settings.api_keys
+            and scope["path"].startswith(PROTECTED_PREFIX)
+        ):
+            given = next((v for k, v in scope["headers"] if k == _HEADER), None)
+            if given is None or not key_matches(given, self.settings):
+                error = ProblemError(
+                    401,
+                    f"missing or unknown API key; send a configured key in {API_KEY_HEADER}",
+                    kind="unauthorized",
+                    headers={"WWW-Authenticate": API_KEY_HEADER},
+                )
+                await error.as_response(scope["path"])(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+def document_api_keys(app: FastAPI) -> None:
+    """Declare the ``X-API-Key`` scheme on every ``/v1`` operation of the OpenAPI document."""
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = get_openapi(
+                title=app.title,
+                version=app.version,
+                description=app.description,
+                routes=app.routes,
+            )
+            schema.setdefault("components", {})["securitySchemes"] = {
+                "APIKey": {"type": "apiKey", "in": "header", "name": API_KEY_HEADER}
+            }
+            for path, operations in schema["paths"].items():
+                if path.startswith(PROTECTED_PREFIX):
+                    for operation in operations.values():
+                        operation["security"] = [{"APIKey": []}]
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_bind(host: str, settings: Settings) -> None:
+    """Refuse a non-loopback bind address when no API keys are configured."""
+    if not settings.api_keys and not is_loopback(host):
+        raise ValueError(
+            f"refusing to listen on {host!r} without API keys: anyone who can reach it could "
+            f"run episodes and jobs. Set HYBRID_AGENT_API_KEYS (a JSON list, e.g. "
+            f"'[\"a-long-random-key\"]') or bind 127.0.0.1."
+        )

@@ -1,0 +1,204 @@
+"""RFC 9457 problem details: every error the API returns is ``application/problem+json``.
+
+Body: ``type``, ``title``, ``status``, ``detail``, ``instance`` (the request path) and, for
+validation errors, ``errors``: one ``{"field", "message", "type"}`` per offending field, with
+``field`` a dotted path such as ``body.planner.kind`` or ``query.limit``.
+
+Raise :class:`ProblemError` from routes and dependencies; request-validation errors, unknown
+routes, wrong methods and unexpected exceptions are turned into problems by the handlers that
+:func:`install_error_handlers` registers.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field, ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+PROBLEM_JSON = "application/problem+json"
+PROBLEM_BASE = "urn:hybrid-agent:problem:"
+log = logging.getLogger(__name__)
+
+
+class FieldError(BaseModel):
+    field: str = Field(description="Dotted location, e.g. `body.planner.kind`.")
+    message: str
+    type: str
+
+
+class Problem(BaseModel):
+    """The RFC 9457 body of every error response."""
+
+    type: str = Field(description="`about:blank` or `urn:hybrid-agent:problem:<kind>`.")
+    title: str
+    status: int
+    detail: str
+    instance: str = Field(description="The request path.")
+    errors: list[FieldError] | None = Field(None, description="One entry per offending field.")
+
+
+_PROBLEM_SCHEMA = Problem.model_json_schema(ref_template="#/components/schemas/{model}")
+_PROBLEM_SCHEMA.pop("$defs", None)
+_PROBLEM_SCHEMA["properties"]["errors"] = {
+    "anyOf": [{"type": "array", "items": FieldError.model_json_schema()}, {"type": "null"}]
+}
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses=`` entries saying these statuses answer with problem+json."""
+    return {
+        status: {
+            "description": HTTPStatus(status).phrase,
+            "content": {PROBLEM_JSON: {"schema": _PROBLEM_SCHEMA}},
+        }
+        for status in statuses
+    }
+
+
+def field_error(field: str, message: str, type_: str = "value_error") -> dict[str, str]:
+    return {"field": field, "message": message, "type": type_}
+
+
+class ProblemError(StarletteHTTPException):
+    """An HTTP error with a problem+json body.
+
+    A subclass of Starlette's ``HTTPException`` so that FastAPI passes it through unchanged
+    even when it is raised while the request body is being read (the body-size limit).
+    """
+
+    def __init__(
+        self,
+        status: int,
+        detail: str,
+        *,
+        kind: str | None = None,
+        title: str | None = None,
+        errors: Sequence[dict[str, str]] | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(status_code=status, detail=detail, headers=headers)
+        self.kind = kind
+        self.title = title or HTTPStatus(status).phrase
+        self.errors = list(errors) if errors else None
+
+    def as_response(self, instance: str) -> JSONResponse:
+        """This error as a response, for code outside FastAPI's handlers (ASGI middleware)."""
+        return problem_json(
+            instance,
+            self.status_code,
+            str(self.detail),
+            kind=self.kind,
+            title=self.title,
+            errors=self.errors,
+            headers=self.headers,
+        )
+
+
+def unprocessable(field: str, message: str, type_: str = "value_error") -> ProblemError:
+    """A 422 naming one field, for checks that pydantic cannot do (unknown env, bad obs...)."""
+    return ProblemError(
+        422,
+        f"{field}: {message}",
+        kind="validation-error",
+        title="Request validation failed",
+        errors=[field_error(field, message, type_)],
+    )
+
+
+def not_found(what: str, ident: str) -> ProblemError:
+    return ProblemError(404, f"{what} {ident!r} does not exist", kind="not-found")
+
+
+def problem_json(
+    instance: str,
+    status: int,
+    detail: str,
+    *,
+    kind: str | None = None,
+    title: str | None = None,
+    errors: Sequence[dict[str, str]] | None = None,
+    headers: Mapping[str, str] | None = None,
+) -> JSONResponse:
+    """A problem+json response; ``instance`` is the request path."""
+    body: dict[str, Any] = {
+        "type": f"{PROBLEM_BASE}{kind}" if kind else "about:blank",
+        "title": title or HTTPStatus(status).phrase,
+        "status": status,
+        "detail": detail,
+        "instance": instance,
+    }
+    if errors:
+        body["errors"] = list(errors)
+    return JSONResponse(body, status_code=status, media_type=PROBLEM_JSON, headers=headers)
+
+
+def problem_response(request: Request, status: int, detail: str, **kw: Any) -> JSONResponse:
+    return problem_json(request.url.path, status, detail, **kw)
+
+
+def _loc_to_field(loc: Sequence[str | int]) -> str:
+    return ".".join(str(part) for part in loc)
+
+
+def validation_errors(raw: Sequence[Any]) -> list[dict[str, str]]:
+    """Pydantic/FastAPI error dicts as ``{"field", "message", "type"}``."""
+    return [
+        field_error(_loc_to_field(e.get("loc", ())), str(e.get("msg", "")), str(e.get("type", "")))
+        for e in raw
+    ]
+
+
+def body_validation_problem(error: ValidationError) -> ProblemError:
+    """A 422 for a body validated by hand (``Model.model_validate_json``), fields as ``body.*``."""
+    errors = [
+        field_error(_loc_to_field(("body", *e["loc"])), e["msg"], e["type"])
+        for e in error.errors(include_url=False)
+    ]
+    return ProblemError(
+        422,
+        "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5]) or "invalid body",
+        kind="validation-error",
+        title="Request validation failed",
+        errors=errors,
+    )
+
+
+async def _on_problem(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    if isinstance(exc, ProblemError):
+        return exc.as_response(request.url.path)
+    return problem_response(request, exc.status_code, str(exc.detail), headers=exc.headers)
+
+
+async def _on_validation(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    errors = validation_errors(exc.errors())
+    detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5])
+    return problem_response(
+        request,
+        422,
+        detail or "invalid request",
+        kind="validation-error",
+        title="Request validation failed",
+        errors=errors,
+    )
+
+
+async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+    log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    return problem_response(
+        request, 500, "internal error; the service log has the details", kind="internal"
+    )
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(StarletteHTTPException, _on_problem)
+    app.add_exception_handler(RequestValidationError, _on_validation)
+    app.add_exception_handler(Exception, _on_unexpected)

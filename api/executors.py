@@ -1,0 +1,143 @@
+"""Which executor acts for a request: a registered model, or an untrained one, with its skills.
+
+Networks are loaded once per registered model and shared (inference only); each episode or
+session gets its own :class:`~hybrid_agent.executor.Executor` around them (its own RNG, its
+own compiled-strategy cache: executors are not thread-safe). The other registered models of
+the same env, with the same actions and observations, are added as skills by their names.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from hybrid_agent.envs import action_names, make_env
+from hybrid_agent.executor.checkpoint import load_network, read_meta
+from hybrid_agent.executor.config import get_preset
+from hybrid_agent.executor.executor import Executor
+from hybrid_agent.executor.networks import build_q_network
+from hybrid_agent.store import ModelRegistry, ModelRow
+
+UNTRAINED_SEED = 0  # untrained weights are the same on every start: episodes stay comparable
+
+
+class ModelError(ValueError):
+    """The named model is unknown or doesn't fit the env (the API answers 422 on ``model``)."""
+
+
+@dataclass(frozen=True)
+class ResolvedModel:
+    """An executor's networks and the spaces it acts in."""
+
+    name: str | None  # registered name; None for an untrained executor
+    env_id: str
+    networks: dict[str, nn.Module]  # "default" plus skills
+    action_names: list[str]
+    obs_shape: tuple[int, ...]
+    obs_dtype: np.dtype[Any]
+    untrained: bool
+
+    def executor(self, *, seed: int) -> Executor:
+        return Executor(networks=self.networks, action_names=self.action_names, seed=seed)
+
+
+@dataclass(frozen=True)
+class _Loaded:
+    network: nn.Module
+    action_names: list[str]
+    obs_shape: tuple[int, ...]
+    obs_dtype: np.dtype[Any]
+
+
+class ExecutorCache:
+    """Resolves ``(env_id, model name | None)``; loads each checkpoint once (thread-safe)."""
+
+    def __init__(self, registry: ModelRegistry) -> None:
+        self.registry = registry
+        self._lock = threading.Lock()
+        self._loaded: dict[tuple[str, str, float], _Loaded] = {}
+        self._untrained: dict[str, _Loaded] = {}
+
+    def resolve(self, env_id: str, model: str | None) -> ResolvedModel:
+        """The named model (``ModelError`` if unknown or for another env), or the env's default
+        model, or an untrained executor when the env has no registered model."""
+        if model is not None:
+            row = self.registry.get(model)
+            if row is None:
+                known = ", ".join(r.name for r in self.registry.find()) or "none"
+                raise ModelError(f"unknown model {model!r}; registered: {known}")
+            if row.env_id != env_id:
+                raise ModelError(f"model {model!r} is for {row.env_id}, not {env_id}")
+        else:
+            row = self.registry.default_for(env_id)
+        if row is None:
+            base = self._untrained_for(env_id)
+            return ResolvedModel(
+                name=None,
+                env_id=env_id,
+                networks={"default": base.network},
+                action_names=base.action_names,
+                obs_shape=base.obs_shape,
+                obs_dtype=base.obs_dtype,
+                untrained=True,
+            )
+        base = self._load(row)
+        networks = {"default": base.network}
+        for other in self.registry.find(env_id=env_id):
+            if other.name == row.name:
+                continue
+            skill = self._load(other)
+            if (skill.action_names, skill.obs_shape) == (base.action_names, base.obs_shape):
+                networks[other.name] = skill.network
+        return ResolvedModel(
+            name=row.name,
+            env_id=env_id,
+            networks=networks,
+            action_names=base.action_names,
+            obs_shape=base.obs_shape,
+            obs_dtype=base.obs_dtype,
+            untrained=False,
+        )
+
+    def _load(self, row: ModelRow) -> _Loaded:
+        key = (row.name, row.path, row.updated_at.timestamp())
+        with self._lock:
+            loaded = self._loaded.get(key)
+            if loaded is None:
+                meta = read_meta(row.path)
+                loaded = _Loaded(
+                    network=load_network(row.path, meta),
+                    action_names=list(meta.action_names),
+                    obs_shape=tuple(meta.observation.shape),
+                    obs_dtype=np.dtype(meta.observation.dtype),
+                )
+                self._loaded[key] = loaded
+            return loaded
+
+    def _untrained_for(self, env_id: str) -> _Loaded:
+        with self._lock:
+            loaded = self._untrained.get(env_id)
+            if loaded is None:
+                loaded = _build_untrained(env_id)
+                self._untrained[env_id] = loaded
+            return loaded
+
+
+def _build_untrained(env_id: str) -> _Loaded:
+    env = make_env(env_id)
+    try:
+        space = env.observation_space
+        assert space.shape is not None and space.dtype is not None
+        shape, dtype, names = tuple(space.shape), np.dtype(space.dtype), action_names(env)
+    finally:
+        env.close()
+    preset = "videopinball" if len(shape) == 3 else "cartpole"
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(UNTRAINED_SEED)
+        network = build_q_network(get_preset(preset), shape, len(names)).eval()
+    return _Loaded(network=network, action_names=names, obs_shape=shape, obs_dtype=dtype)

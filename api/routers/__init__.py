@@ -1,0 +1,42 @@
+"""Routers and lifespan hooks of the app; ``create_app`` includes everything listed here.
+
+To add a resource: write ``api/routers/<name>.py`` with ``router = APIRouter(prefix="/v1/...")``
+and append ``<name>.router`` to :data:`ROUTERS`. Every path under ``/v1/`` is behind the API-key
+check (``api.auth.APIKeyMiddleware``). Route ``name=`` values become the OpenAPI operation ids,
+so keep them unique and stable. Routes are matched in order: the sessions router comes first
+because its act route is the latency-critical one.
+
+To run something for the app's lifetime (e.g. a job supervisor), append to :data:`LIFESPANS` a
+callable ``hook(app) -> async context manager``. Hooks are entered in order after the core
+services are on ``app.state`` (``settings``, ``store``, ``metrics``, ``runner``, ``sessions``,
+``executors``) and exited in reverse order before those are closed::
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.jobs = Supervisor(app.state.store, app.state.settings)
+        app.state.jobs.start()
+        try:
+            yield
+        finally:
+            app.state.jobs.stop()
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from contextlib import AbstractAsyncContextManager
+
+from fastapi import APIRouter, FastAPI
+
+from api.routers import analyses, episodes, jobs, models, sessions
+
+Lifespan = Callable[[FastAPI], AbstractAsyncContextManager[None]]
+
+ROUTERS: list[APIRouter] = [
+    sessions.router,
+    episodes.router,
+    models.router,
+    analyses.router,
+    jobs.router,
+]
+LIFESPANS: list[Lifespan] = [analyses.lifespan, jobs.lifespan]

@@ -1,0 +1,27 @@
+"""``/v1/models``: the registry of executors (shipped, under models_dir, trained by jobs)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Query
+
+from api.deps import ModelsDep
+from api.errors import not_found
+from api.schemas import ModelList, ModelPublic
+
+router = APIRouter(prefix="/v1/models", tags=["models"])
+
+
+@router.get("", name="list_models", response_model=ModelList)
+def list_models(
+    models: ModelsDep, env_id: str | None = Query(None, description="Only models for this env.")
+) -> ModelList:
+    """Every registered executor with its metadata and metrics."""
+    return ModelList(items=[ModelPublic.from_row(r) for r in models.find(env_id=env_id)])
+
+
+@router.get("/{name}", name="get_model", response_model=ModelPublic)
+def get_model(name: str, models: ModelsDep) -> ModelPublic:
+    row = models.get(name)
+    if row is None:
+        raise not_found("model", name)
+    return ModelPublic.from_row(row)

@@ -1,0 +1,46 @@
+"""System routes: liveness, readiness, Prometheus metrics. Not behind API keys."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from sqlalchemy import text
+
+from api.deps import MetricsDep
+from api.errors import ProblemError
+from api.schemas import Health
+
+router = APIRouter(tags=["system"])
+
+
+@router.get("/livez", name="livez", response_model=Health)
+async def livez() -> Health:
+    """The process is up and serving HTTP."""
+    return Health(status="ok")
+
+
+@router.get(
+    "/readyz",
+    name="readyz",
+    response_model=Health,
+    responses={503: {"description": "Not ready (startup unfinished or database unreachable)."}},
+)
+def readyz(request: Request) -> Health:
+    """Startup finished and the database answers."""
+    store = getattr(request.app.state, "store", None)
+    if store is None or not getattr(request.app.state, "ready", False):
+        raise ProblemError(503, "the service is starting up", kind="not-ready")
+    try:
+        with store.engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+    except Exception as e:
+        raise ProblemError(
+            503, f"database unreachable: {type(e).__name__}", kind="not-ready"
+        ) from None
+    return Health(status="ok")
+
+
+@router.get("/metrics", name="metrics", response_class=Response)
+async def metrics(m: MetricsDep) -> Response:
+    """Prometheus text format: request latency, act latency, planner calls by outcome."""
+    return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)

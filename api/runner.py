@@ -1,0 +1,119 @@
+"""Runs accepted episodes on a small thread pool, never on the event loop.
+
+An episode is CPU-bound Python plus torch (which releases the GIL), so a couple of threads
+keep the HTTP side responsive. Stopping the runner makes running episodes end at their next
+step (stored as failed, "service stopped") and fails the queued ones, so nothing is left
+``queued`` or ``running`` by a clean shutdown.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+from api.executors import ExecutorCache
+from api.metrics import Metrics
+from api.schemas import EpisodeCreate
+from hybrid_agent.agent import HybridAgent
+from hybrid_agent.config import Settings
+from hybrid_agent.envs import describer_for, make_env
+from hybrid_agent.planner import make_planner
+from hybrid_agent.store import EpisodeRepository, Store, VideoFile
+from hybrid_agent.video import encode_gif, frame_ms
+
+log = logging.getLogger(__name__)
+VIDEO_NAME = "video.gif"
+
+
+class EpisodeRunner:
+    def __init__(
+        self,
+        *,
+        store: Store,
+        settings: Settings,
+        executors: ExecutorCache,
+        metrics: Metrics,
+        owner: str,
+        workers: int = 2,
+    ) -> None:
+        self.repo = EpisodeRepository(store)
+        self.settings = settings
+        self.executors = executors
+        self.metrics = metrics
+        self.owner = owner
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="episode")
+        self._stopping = threading.Event()
+        self._lock = threading.Lock()
+        self._unfinished: set[str] = set()
+
+    def submit(self, episode_id: str, spec: EpisodeCreate, seed: int) -> None:
+        with self._lock:
+            self._unfinished.add(episode_id)
+        self._pool.submit(self._run, episode_id, spec, seed)
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        with self._lock:
+            left = sorted(self._unfinished)
+            self._unfinished.clear()
+        for episode_id in left:
+            self.repo.fail(episode_id, "service stopped before the episode ran")
+
+    def _run(self, episode_id: str, spec: EpisodeCreate, seed: int) -> None:
+        status = "failed"
+        try:
+            self.repo.mark_running(episode_id)
+            self._play(episode_id, spec, seed)
+            status = "succeeded"
+        except Exception as e:
+            if not self._stopping.is_set():
+                log.exception("episode %s failed", episode_id)
+            self.repo.fail(episode_id, f"{type(e).__name__}: {e}")
+        finally:
+            with self._lock:
+                self._unfinished.discard(episode_id)
+            self.metrics.episodes.labels(status).inc()
+
+    def _play(self, episode_id: str, spec: EpisodeCreate, seed: int) -> None:
+        resolved = self.executors.resolve(spec.env_id, spec.model)
+        planner_settings = self.settings.planner
+        planner = make_planner(
+            planner_settings, kind=spec.planner.kind, cache_dir=self.settings.planner_cache_dir
+        )
+        env = make_env(
+            spec.env_id, seed=seed, render_mode="rgb_array" if spec.record_video else None
+        )
+        try:
+            agent = HybridAgent(
+                executor=resolved.executor(seed=seed),
+                planner=planner,
+                env_id=spec.env_id,
+                action_names=resolved.action_names,
+                describer=describer_for(spec.env_id),
+                every_n=spec.planner.every_n or planner_settings.every_n,
+                mode=spec.planner.mode,
+                deadline_s=spec.planner.deadline_s or planner_settings.deadline_s,
+                explore=spec.epsilon,
+                on_call=self.metrics.count_planner_call,
+            )
+            record = agent.run_episode(
+                env,
+                seed=seed,
+                max_steps=spec.max_steps,
+                record_frames=spec.record_video,
+                model=resolved.name,
+                untrained=resolved.untrained,
+                should_stop=self._stopping.is_set,
+            )
+        finally:
+            env.close()
+            close = getattr(planner, "close", None)
+            if close is not None:
+                close()
+        video = None
+        if record.frames:
+            delay = frame_ms(spec.env_id, record.length, len(record.frames))
+            video = VideoFile(VIDEO_NAME, encode_gif(record.frames, delay_ms=delay))
+        self.repo.complete(episode_id, record, video=video)

@@ -1,0 +1,329 @@
+"""Request (``*Create``) and response (``*Public``) models of the HTTP API.
+
+Requests forbid unknown fields, so a typo is a 422 naming the field instead of being ignored.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+from hybrid_agent.config import PlannerKind
+from hybrid_agent.planner import PlannerCall, Strategy
+from hybrid_agent.store.models import EpisodeRow, ModelRow
+from hybrid_agent.store.models_registry import MODEL_NAME
+
+MODEL_PATTERN = MODEL_NAME.pattern
+
+EpisodeStatus = Literal["queued", "running", "succeeded", "failed"]
+PlannerMode = Literal["async", "sync"]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+# --------------------------------------------------------------------------- models
+
+
+class ModelPublic(BaseModel):
+    name: str
+    env_id: str
+    source: str = Field(description="shipped | models_dir | job")
+    action_names: list[str]
+    observation_shape: list[int] | None
+    observation_dtype: str | None
+    steps_trained: int | None
+    metrics: dict[str, Any]
+    lineage: dict[str, Any]
+    metadata: dict[str, Any]
+    created_at: datetime
+    updated_at: datetime
+
+    @classmethod
+    def from_row(cls, row: ModelRow) -> ModelPublic:
+        meta = row.meta
+        obs = meta.get("observation")
+        obs = obs if isinstance(obs, dict) else {}
+        shape, dtype = obs.get("shape"), obs.get("dtype")
+        return cls(
+            name=row.name,
+            env_id=row.env_id,
+            source=row.source,
+            action_names=list(meta.get("action_names") or []),
+            observation_shape=list(shape) if shape is not None else None,
+            observation_dtype=str(dtype) if dtype is not None else None,
+            steps_trained=meta.get("steps_trained"),
+            metrics=row.metrics,
+            lineage=row.lineage,
+            metadata=meta,
+            created_at=row.created_at,
+            updated_at=row.updated_at,
+        )
+
+
+class ModelList(BaseModel):
+    items: list[ModelPublic]
+
+
+# --------------------------------------------------------------------------- planner options
+
+
+class PlannerOptions(_Request):
+    """Which planner answers strategy requests, how often, and whether the loop waits."""
+
+    kind: PlannerKind = Field("rules", description="`rules` (offline) or `llm`.")
+    every_n: int | None = Field(
+        None, ge=1, le=1_000_000, description="Steps between requests; default from settings."
+    )
+    mode: PlannerMode = Field(
+        "async",
+        description="`async`: the executor never waits, an answer takes effect at the first "
+        "step after it arrives. `sync`: the loop waits (reproducible evaluation).",
+    )
+    deadline_s: float | None = Field(
+        None, gt=0, le=600, description="Async mode: after this, rules answer instead."
+    )
+
+
+# --------------------------------------------------------------------------- episodes
+
+ModelName = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=MODEL_PATTERN)]
+
+
+class EpisodeCreate(_Request):
+    """Run one episode in the service."""
+
+    env_id: str = Field(
+        min_length=1, max_length=128, description="`ALE/<Game>-v5` or a classic-control id."
+    )
+    model: ModelName | None = Field(
+        None, description="Registered executor; default: the env's model, else untrained."
+    )
+    planner: PlannerOptions = Field(default_factory=PlannerOptions)
+    max_steps: int | None = Field(
+        None, ge=1, le=200_000, description="Stop after this many steps (truncated)."
+    )
+    seed: int | None = Field(
+        None, ge=0, le=2**31 - 1, description="Env reset and exploration seed; default random."
+    )
+    record_video: bool = Field(False, description="Keep an animated GIF of the episode.")
+    epsilon: float | None = Field(
+        None, ge=0.0, le=1.0, description="Exploration when the strategy sets none (0 = greedy)."
+    )
+
+
+class PlannerPublic(BaseModel):
+    kind: str
+    mode: str
+    every_n: int
+
+
+class EpisodeLinks(BaseModel):
+    self: str
+    steps: str
+    strategies: str
+    planner_calls: str
+    video: str | None
+
+
+class EpisodePublic(BaseModel):
+    id: str
+    status: EpisodeStatus
+    error: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    env_id: str
+    model: str | None
+    untrained: bool = Field(description="True when an untrained executor acted (no model).")
+    planner: PlannerPublic
+    seed: int | None
+    max_steps: int | None
+    record_video: bool
+    raw_return: float | None = Field(description="The game's own return (never shaped).")
+    shaped_return: float | None
+    length: int | None
+    lives_lost: int | None
+    terminated: bool | None
+    truncated: bool | None
+    action_names: list[str]
+    links: EpisodeLinks
+
+    @classmethod
+    def from_row(cls, row: EpisodeRow) -> EpisodePublic:
+        base = f"/v1/episodes/{row.id}"
+        return cls(
+            id=row.id,
+            status=row.status,
+            error=row.error,
+            created_at=row.created_at,
+            started_at=row.started_at,
+            finished_at=row.finished_at,
+            env_id=row.env_id,
+            model=row.model,
+            untrained=row.untrained,
+            planner=PlannerPublic(kind=row.planner, mode=row.planner_mode, every_n=row.every_n),
+            seed=row.seed,
+            max_steps=row.max_steps,
+            record_video=row.record_video,
+            raw_return=row.raw_return,
+            shaped_return=row.shaped_return,
+            length=row.length,
+            lives_lost=row.lives_lost,
+            terminated=row.terminated,
+            truncated=row.truncated,
+            action_names=list(row.action_names),
+            links=EpisodeLinks(
+                self=base,
+                steps=f"{base}/steps",
+                strategies=f"{base}/strategies",
+                planner_calls=f"{base}/planner-calls",
+                video=f"{base}/video" if row.video_file else None,
+            ),
+        )
+
+
+class EpisodeList(BaseModel):
+    items: list[EpisodePublic]
+    total: int
+    limit: int
+    offset: int
+
+
+class EpisodeSteps(BaseModel):
+    """Per-step arrays from ``start`` (inclusive) to ``stop`` (exclusive)."""
+
+    start: int
+    stop: int
+    length: int
+    action_names: list[str]
+    actions: list[int]
+    rewards: list[float] = Field(description="The game's own reward per step.")
+    shaped_rewards: list[float]
+    lives: list[int] = Field(description="Lives after each step; -1 for games without lives.")
+    q_max: list[float]
+    q_mean: list[float]
+    q_taken: list[float]
+    obs_hash: list[str] = Field(description="64-bit observation hashes, hex.")
+    features: dict[str, list[float | None]]
+
+
+class StrategyChangePublic(BaseModel):
+    step: int = Field(description="First step at which the strategy was in force.")
+    requested_at_step: int
+    source: str = Field(description="rules | llm | fallback:<reason> | expired")
+    latency_ms: float
+    strategy: Strategy
+
+
+class StrategyTimeline(BaseModel):
+    items: list[StrategyChangePublic]
+
+
+class PlannerCallList(BaseModel):
+    items: list[PlannerCall]
+
+
+# --------------------------------------------------------------------------- sessions
+
+
+class SessionCreate(_Request):
+    """Open a stepping session: the service acts, the caller's env (or a server env) steps."""
+
+    env_id: str = Field(min_length=1, max_length=128)
+    model: ModelName | None = Field(
+        None, description="Registered executor; default: the env's model, else untrained."
+    )
+    client_env: bool = Field(
+        True,
+        description="True: the caller owns the env and sends observations to `act`. False: "
+        "the service runs the env; drive it with `step`.",
+    )
+    planner: PlannerOptions | None = Field(
+        None, description="Consult a planner every N actions; null = the executor acts alone."
+    )
+    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="Exploration and env seed.")
+    epsilon: float | None = Field(
+        None, ge=0.0, le=1.0, description="Exploration when the strategy sets none (0 = greedy)."
+    )
+
+
+class SessionLinks(BaseModel):
+    self: str
+    act: str | None
+    step: str | None
+    reset: str
+
+
+class SessionPublic(BaseModel):
+    id: str
+    env_id: str
+    model: str | None
+    untrained: bool
+    client_env: bool
+    action_names: list[str]
+    observation_shape: list[int]
+    observation_dtype: str
+    planner: PlannerPublic | None
+    skills: list[str]
+    step: int = Field(description="Actions taken in the current episode.")
+    episode_return: float
+    done: bool
+    idle_timeout_s: float
+    links: SessionLinks
+
+
+class ActRequest(_Request):
+    """One observation of the caller's env; exactly one of the two observation fields."""
+
+    observation: list[Any] | None = Field(
+        None, description="Nested JSON numbers with the model's observation shape."
+    )
+    observation_b64: str | None = Field(
+        None, description="Raw C-order bytes in the model's dtype, base64 (for image stacks)."
+    )
+    reward: float | None = Field(None, description="Reward received for the previous action.")
+    lives: int | None = Field(None, ge=0, description="Lives left (a decrease = life lost).")
+    episode_start: bool = Field(False, description="This observation starts a new episode.")
+
+
+class Decision(BaseModel):
+    action: int
+    action_name: str
+    q_values: list[float] = Field(description="Raw Q-values of the acting network.")
+    skill: str
+    epsilon: float
+    explored: bool
+    step: int
+    strategy: Strategy | None = Field(description="The strategy in force for this action.")
+    strategy_source: str | None
+
+
+class StepRequest(_Request):
+    action: int | None = Field(None, ge=0, description="Take this action instead.")
+    include_observation: bool = Field(False, description="Return the next observation.")
+
+
+class StepResponse(Decision):
+    """``action`` is the action taken; ``overridden`` when it was the caller's, not the
+    executor's (whose preference the Q-values still show)."""
+
+    overridden: bool
+    reward: float = Field(description="The game's own reward for this step.")
+    terminated: bool
+    truncated: bool
+    lives: int
+    life_lost: bool
+    episode_return: float
+    observation: list[Any] | None
+
+
+class ResetRequest(_Request):
+    seed: int | None = Field(None, ge=0, le=2**31 - 1)

@@ -1,0 +1,296 @@
+"""Episodes in the store: rows for metadata, ``.npz`` files for per-step arrays, a video file.
+
+Lifecycle: :meth:`EpisodeRepository.create` (``queued``) -> :meth:`mark_running` ->
+:meth:`complete` (``succeeded``) or :meth:`fail`. ``complete`` writes the files into a staging
+directory, renames it into place, then commits the row, its strategy timeline and its planner
+calls in one transaction; if that transaction fails the directory is removed again, so a
+crash leaves either a whole episode or none (a directory without a succeeded row is an orphan
+that :meth:`recover` deletes).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select, update
+
+from hybrid_agent.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
+from hybrid_agent.planner.protocol import PlannerCall
+from hybrid_agent.planner.schemas import Strategy
+from hybrid_agent.store.artifacts import read_npz, write_npz
+from hybrid_agent.store.db import Store
+from hybrid_agent.store.models import (
+    EpisodeRow,
+    PlannerCallRow,
+    StrategyChangeRow,
+    new_id,
+    utcnow,
+)
+
+KIND = "episodes"
+STEPS_FILE = "steps.npz"
+FEATURES_FILE = "features.npz"
+
+
+def new_owner() -> str:
+    """A runner's identity for EpisodeRow.owner: ``host:pid:instance``.
+
+    Lets a restarted service tell its own interrupted episodes from episodes that another live
+    instance (another process, or another app in this process) is still running.
+    """
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+OWNER = new_owner()  # the default owner: this process
+
+
+# PlannerCall fields that have a column (all of them today; a field added to PlannerCall later
+# is dropped here until a migration adds its column).
+_CALL_COLUMNS = [k for k in PlannerCall.model_fields if k in PlannerCallRow.__table__.columns]
+
+
+@dataclass(frozen=True)
+class VideoFile:
+    """An encoded video to store with an episode."""
+
+    name: str  # e.g. "video.gif"; a fixed name chosen by the service, never by a client
+    data: bytes
+
+
+def planner_call_row(call: PlannerCall, seq: int) -> PlannerCallRow:
+    """A row for ``call`` (the caller sets ``episode_id`` or ``job_id``)."""
+    fields = call.model_dump()
+    return PlannerCallRow(seq=seq, **{k: fields[k] for k in _CALL_COLUMNS if k in fields})
+
+
+def planner_call_from_row(row: PlannerCallRow) -> PlannerCall:
+    return PlannerCall.model_validate({k: getattr(row, k) for k in _CALL_COLUMNS})
+
+
+def _owner_gone(owner: str | None, current: str) -> bool:
+    """Whether the runner recorded in ``owner`` is known to be gone (same host only)."""
+    if owner is None:
+        return True
+    host, _, rest = owner.partition(":")
+    pid_text = rest.partition(":")[0]
+    if host != socket.gethostname() or not pid_text.isdigit():
+        return False
+    if int(pid_text) == os.getpid():
+        return owner != current  # an earlier app in this same process
+    try:
+        os.kill(int(pid_text), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+class EpisodeRepository:
+    def __init__(self, store: Store) -> None:
+        self.store = store
+
+    # ------------------------------------------------------------------ writes
+
+    def create(self, *, owner: str = OWNER, **fields: Any) -> EpisodeRow:
+        """Insert a ``queued`` episode with the accepted request's fields; return the row."""
+        row = EpisodeRow(id=new_id(), status="queued", owner=owner, **fields)
+        with self.store.begin() as s:
+            s.add(row)
+        return row
+
+    def mark_running(self, episode_id: str) -> None:
+        with self.store.begin() as s:
+            s.execute(
+                update(EpisodeRow)
+                .where(EpisodeRow.id == episode_id)
+                .values(status="running", started_at=utcnow())
+            )
+
+    def fail(self, episode_id: str, error: str) -> None:
+        with self.store.begin() as s:
+            s.execute(
+                update(EpisodeRow)
+                .where(EpisodeRow.id == episode_id)
+                .values(status="failed", error=error[:4000], finished_at=utcnow())
+            )
+
+    def complete(
+        self, episode_id: str, record: EpisodeRecord, *, video: VideoFile | None = None
+    ) -> EpisodeRow:
+        """Store ``record`` (files, then one transaction); the row becomes ``succeeded``."""
+        artifacts = self.store.artifacts
+        with artifacts.staged(KIND, episode_id) as staging:
+            write_npz(staging / STEPS_FILE, record.steps)
+            write_npz(staging / FEATURES_FILE, record.features)
+            if video is not None:
+                (staging / Path(video.name).name).write_bytes(video.data)
+        try:
+            with self.store.begin() as s:
+                row = s.get_one(EpisodeRow, episode_id)
+                row.status = "succeeded"
+                row.finished_at = utcnow()
+                row.raw_return = record.raw_return
+                row.shaped_return = record.shaped_return
+                row.length = record.length
+                row.lives_lost = record.lives_lost
+                row.terminated = record.terminated
+                row.truncated = record.truncated
+                row.untrained = record.untrained_executor
+                row.action_names = list(record.action_names)
+                row.feature_names = list(record.features)
+                row.artifacts = artifacts.relative(artifacts.dir_for(KIND, episode_id))
+                row.video_file = Path(video.name).name if video is not None else None
+                row.planner_calls = [
+                    planner_call_row(c, i) for i, c in enumerate(record.planner_calls)
+                ]
+                row.strategies = [
+                    StrategyChangeRow(
+                        seq=i,
+                        step=c.step,
+                        requested_at_step=c.requested_at_step,
+                        source=c.source,
+                        latency_ms=c.latency_ms,
+                        strategy=c.strategy.model_dump(mode="json"),
+                    )
+                    for i, c in enumerate(record.strategies)
+                ]
+        except BaseException:
+            artifacts.remove(KIND, episode_id)
+            raise
+        return row
+
+    def recover(self, *, owner: str = OWNER, orphan_age_s: float = 3600.0) -> tuple[int, list[str]]:
+        """After a restart: fail episodes whose runner is gone, delete orphaned directories.
+
+        Returns the number of episodes marked failed and the names of directories removed.
+        """
+        with self.store.begin() as s:
+            rows = s.scalars(
+                select(EpisodeRow).where(EpisodeRow.status.in_(("queued", "running")))
+            ).all()
+            gone = [r for r in rows if _owner_gone(r.owner, owner)]
+            for r in gone:
+                r.status = "failed"
+                r.error = "interrupted: the service stopped before the episode finished"
+                r.finished_at = utcnow()
+
+        def referenced(episode_id: str) -> bool:
+            with self.store.read() as s:
+                status = s.scalar(select(EpisodeRow.status).where(EpisodeRow.id == episode_id))
+            return status == "succeeded"
+
+        removed = self.store.artifacts.remove_orphans(KIND, referenced, older_than_s=orphan_age_s)
+        return len(gone), removed
+
+    # ------------------------------------------------------------------ reads
+
+    def get(self, episode_id: str) -> EpisodeRow | None:
+        with self.store.read() as s:
+            return s.get(EpisodeRow, episode_id)
+
+    def find(
+        self,
+        *,
+        env_id: str | None = None,
+        model: str | None = None,
+        planner: str | None = None,
+        status: str | None = None,
+        limit: int = 50,
+        offset: int = 0,
+    ) -> tuple[list[EpisodeRow], int]:
+        """Newest first; returns one page and the total number matching the filters."""
+        filters = [
+            col == value
+            for col, value in (
+                (EpisodeRow.env_id, env_id),
+                (EpisodeRow.model, model),
+                (EpisodeRow.planner, planner),
+                (EpisodeRow.status, status),
+            )
+            if value is not None
+        ]
+        with self.store.read() as s:
+            total = s.scalar(select(func.count()).select_from(EpisodeRow).where(*filters)) or 0
+            rows = s.scalars(
+                select(EpisodeRow)
+                .where(*filters)
+                .order_by(EpisodeRow.created_at.desc(), EpisodeRow.id)
+                .limit(limit)
+                .offset(offset)
+            ).all()
+        return list(rows), total
+
+    def planner_calls(self, episode_id: str) -> list[PlannerCall]:
+        with self.store.read() as s:
+            rows = s.scalars(
+                select(PlannerCallRow)
+                .where(PlannerCallRow.episode_id == episode_id)
+                .order_by(PlannerCallRow.seq)
+            ).all()
+        return [planner_call_from_row(r) for r in rows]
+
+    def strategies(self, episode_id: str) -> list[StrategyChange]:
+        with self.store.read() as s:
+            rows = s.scalars(
+                select(StrategyChangeRow)
+                .where(StrategyChangeRow.episode_id == episode_id)
+                .order_by(StrategyChangeRow.seq)
+            ).all()
+        return [
+            StrategyChange(
+                step=r.step,
+                strategy=Strategy.model_validate(r.strategy),
+                source=r.source,
+                requested_at_step=r.requested_at_step,
+                latency_ms=r.latency_ms,
+            )
+            for r in rows
+        ]
+
+    def _dir(self, row: EpisodeRow) -> Path:
+        if row.status != "succeeded" or row.artifacts is None:
+            raise LookupError(f"episode {row.id} has no stored arrays (status {row.status})")
+        return self.store.artifacts.resolve(row.artifacts)
+
+    def arrays(self, row: EpisodeRow) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """The per-step arrays and the feature timelines of a succeeded episode."""
+        directory = self._dir(row)
+        steps = read_npz(directory / STEPS_FILE)
+        features = read_npz(directory / FEATURES_FILE)
+        return {k: steps[k] for k in STEP_ARRAYS}, features
+
+    def video_path(self, row: EpisodeRow) -> Path | None:
+        if row.video_file is None:
+            return None
+        return self._dir(row) / row.video_file
+
+    def load_record(self, episode_id: str) -> EpisodeRecord:
+        """The stored episode as an :class:`EpisodeRecord` (without frames).
+
+        Raises ``KeyError`` for an unknown id and ``LookupError`` if it hasn't succeeded.
+        """
+        row = self.get(episode_id)
+        if row is None:
+            raise KeyError(episode_id)
+        steps, features = self.arrays(row)
+        return EpisodeRecord(
+            env_id=row.env_id,
+            model=row.model,
+            planner=row.planner,
+            seed=row.seed,
+            steps=steps,
+            features=features,
+            action_names=list(row.action_names),
+            terminated=bool(row.terminated),
+            truncated=bool(row.truncated),
+            strategies=self.strategies(episode_id),
+            planner_calls=self.planner_calls(episode_id),
+            untrained_executor=row.untrained,
+        )

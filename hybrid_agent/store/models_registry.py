@@ -1,0 +1,119 @@
+"""The model registry: named executor checkpoints that episodes, sessions and skills use.
+
+A model is a checkpoint directory (``model.safetensors`` + ``meta.json``). The service
+registers the shipped CartPole executor and every checkpoint directory under
+``settings.models_dir`` at startup; training jobs register what they produce. Only
+``meta.json`` (plain JSON) is read here; weights are loaded by the executor package.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select
+
+from hybrid_agent.store.db import Store
+from hybrid_agent.store.models import ModelRow, utcnow
+
+MODEL_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,128}$")
+SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "assets" / "models"
+SOURCES = ("shipped", "models_dir", "job")
+
+
+def read_meta(path: Path) -> dict[str, Any]:
+    """The ``meta.json`` of a checkpoint directory, as a dict (``ValueError`` if unusable)."""
+    meta_file = path / "meta.json"
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{meta_file}: unreadable checkpoint metadata: {e}") from e
+    if not isinstance(meta, dict) or not isinstance(meta.get("env_id"), str):
+        raise ValueError(f"{meta_file}: metadata must be an object with a string `env_id`")
+    if not (path / "model.safetensors").is_file():
+        raise ValueError(f"{path}: no model.safetensors")
+    return meta
+
+
+class ModelRegistry:
+    def __init__(self, store: Store) -> None:
+        self.store = store
+
+    def register(
+        self,
+        *,
+        name: str,
+        path: Path,
+        source: str,
+        meta: dict[str, Any] | None = None,
+        metrics: dict[str, Any] | None = None,
+        lineage: dict[str, Any] | None = None,
+    ) -> ModelRow:
+        """Insert or update the model ``name`` (its ``meta.json`` is read when ``meta`` is None).
+
+        ``metrics`` defaults to the metadata's ``metrics``; ``lineage`` (job id, config,
+        curriculum, reward spec...) is kept as given.
+        """
+        if not MODEL_NAME.fullmatch(name):
+            raise ValueError(f"model name {name!r} must match {MODEL_NAME.pattern}")
+        if source not in SOURCES:
+            raise ValueError(f"source {source!r} is not one of {SOURCES}")
+        path = path.resolve()
+        meta = read_meta(path) if meta is None else meta
+        values = {
+            "path": str(path),
+            "env_id": str(meta["env_id"]),
+            "source": source,
+            "meta": meta,
+            "metrics": metrics if metrics is not None else dict(meta.get("metrics") or {}),
+        }
+        with self.store.begin() as s:
+            row = s.scalar(select(ModelRow).where(ModelRow.name == name))
+            if row is None:
+                row = ModelRow(name=name, lineage=lineage or {}, **values)
+                s.add(row)
+            else:
+                for key, value in values.items():
+                    setattr(row, key, value)
+                if lineage is not None:
+                    row.lineage = lineage
+                row.updated_at = utcnow()
+        return row
+
+    def sync_directory(self, directory: Path, *, source: str) -> tuple[list[str], list[str]]:
+        """Register every checkpoint directory directly under ``directory`` by its name.
+
+        Returns the names registered and the problems with directories that were skipped.
+        """
+        registered: list[str] = []
+        problems: list[str] = []
+        if not directory.is_dir():
+            return registered, problems
+        for path in sorted(p for p in directory.iterdir() if p.is_dir()):
+            try:
+                self.register(name=path.name, path=path, source=source)
+            except ValueError as e:
+                problems.append(str(e))
+            else:
+                registered.append(path.name)
+        return registered, problems
+
+    def get(self, name: str) -> ModelRow | None:
+        with self.store.read() as s:
+            return s.scalar(select(ModelRow).where(ModelRow.name == name))
+
+    def find(self, *, env_id: str | None = None) -> list[ModelRow]:
+        query = select(ModelRow).order_by(ModelRow.name)
+        if env_id is not None:
+            query = query.where(ModelRow.env_id == env_id)
+        with self.store.read() as s:
+            return list(s.scalars(query).all())
+
+    def default_for(self, env_id: str) -> ModelRow | None:
+        """The model an episode or session uses when none is named: shipped first, then newest."""
+        rows = self.find(env_id=env_id)
+        if not rows:
+            return None
+        return min(rows, key=lambda r: (r.source != "shipped", -r.updated_at.timestamp()))

@@ -1,0 +1,150 @@
+"""System routes, OpenAPI, problem+json for routing errors, API keys, the loopback rule."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from server_fixture import LiveServer, live_server, run_server, server_settings_for, wait_episode
+
+from api.auth import check_bind
+from hybrid_agent.cli import main as cli_main
+from hybrid_agent.config import get_settings
+
+__all__ = ["live_server"]  # the fixture
+PROBLEM = "application/problem+json"
+
+
+def test_health_and_metrics(live_server: LiveServer) -> None:
+    c = live_server.client
+    assert c.get("/livez").json() == {"status": "ok"}
+    assert c.get("/readyz").json() == {"status": "ok"}
+    session = c.post("/v1/sessions", json={"env_id": "CartPole-v1"}).json()
+    assert c.post(session["links"]["act"], json={"observation": [0, 0, 0, 0]}).status_code == 200
+    e = c.post("/v1/episodes", json={"env_id": "CartPole-v1", "max_steps": 5, "seed": 0}).json()
+    wait_episode(c, e["id"])
+    text = c.get("/metrics").text
+    model = session["model"] or "untrained"  # the shipped cartpole-dqn once it is there
+    assert f'hybrid_agent_act_duration_seconds_count{{model="{model}"}} 1.0' in text
+    assert (
+        'hybrid_agent_http_request_duration_seconds_count{method="POST",'
+        'route="/v1/sessions/{session_id}/act",status="200"} 1.0'
+    ) in text
+    assert (
+        'hybrid_agent_planner_calls_total{backend="rules",capability="strategy",outcome="ok"}'
+        in text
+    )
+    assert 'hybrid_agent_episodes_total{status="succeeded"} 1.0' in text
+    assert "hybrid_agent_sessions_open 1.0" in text
+
+
+def test_openapi_has_stable_operation_ids(live_server: LiveServer) -> None:
+    spec = live_server.client.get("/openapi.json").json()
+    ids = {op["operationId"] for path in spec["paths"].values() for op in path.values()}
+    assert {
+        "create_episode",
+        "list_episodes",
+        "get_episode",
+        "get_episode_steps",
+        "get_episode_strategies",
+        "get_episode_planner_calls",
+        "get_episode_video",
+        "create_session",
+        "get_session",
+        "act_session",
+        "step_session",
+        "reset_session",
+        "delete_session",
+        "list_models",
+        "get_model",
+        "livez",
+        "readyz",
+        "metrics",
+    } <= ids
+    act = spec["paths"]["/v1/sessions/{session_id}/act"]["post"]
+    assert "application/problem+json" in act["responses"]["422"]["content"]
+    assert act["security"] == [{"APIKey": []}]
+    assert act["requestBody"]["content"]["application/json"]["schema"]["title"] == "ActRequest"
+    assert "security" not in spec["paths"]["/livez"]["get"]
+    assert spec["components"]["securitySchemes"]["APIKey"]["name"] == "X-API-Key"
+    docs = live_server.client.get("/docs")
+    assert docs.status_code == 200 and "swagger" in docs.text.lower()
+
+
+def test_routing_errors_are_problems(live_server: LiveServer) -> None:
+    c = live_server.client
+    missing = c.get("/v1/nothing-here")
+    assert missing.status_code == 404 and missing.headers["content-type"] == PROBLEM
+    assert missing.json() == {
+        "type": "about:blank",
+        "title": "Not Found",
+        "status": 404,
+        "detail": "Not Found",
+        "instance": "/v1/nothing-here",
+    }
+    wrong = c.delete("/v1/episodes")
+    assert wrong.status_code == 405 and wrong.headers["content-type"] == PROBLEM
+
+
+def test_api_keys_guard_v1_but_not_health(tmp_path: Path) -> None:
+    settings = server_settings_for(tmp_path, api_keys=["key-one", "key-two"])
+    with run_server(settings) as live:
+        c = live.client
+        assert c.get("/livez").status_code == 200
+        assert c.get("/metrics").status_code == 200
+        for headers in ({}, {"X-API-Key": "wrong"}):
+            r = c.get("/v1/models", headers=headers)
+            assert r.status_code == 401 and r.headers["content-type"] == PROBLEM
+            assert "X-API-Key" in r.json()["detail"]
+        assert c.get("/v1/models", headers={"X-API-Key": "key-two"}).status_code == 200
+        r = c.post("/v1/sessions", json={"env_id": "CartPole-v1"}, headers={"X-API-Key": "key-one"})
+        assert r.status_code == 201
+
+
+def test_without_keys_only_loopback_is_allowed() -> None:
+    open_settings = get_settings()
+    for host in ("127.0.0.1", "::1", "localhost", "127.0.0.2"):
+        check_bind(host, open_settings)
+    for host in ("0.0.0.0", "192.168.1.5", "::", "example.com"):
+        with pytest.raises(ValueError, match="API keys"):
+            check_bind(host, open_settings)
+    check_bind("0.0.0.0", get_settings(api_keys=["k"]))
+
+
+def test_serve_refuses_a_public_bind_without_keys(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("HYBRID_AGENT_API_KEYS", raising=False)
+    assert cli_main(["serve", "--host", "0.0.0.0", "--port", "1"]) == 2
+    assert "refusing to listen on '0.0.0.0'" in capsys.readouterr().err
+
+
+def test_models_registry_lists_models_dir_checkpoints(tmp_path: Path) -> None:
+    from server_fixture import write_random_checkpoint
+
+    settings = server_settings_for(tmp_path)
+    write_random_checkpoint(settings.models_dir / "cp-x", "CartPole-v1", seed=2)
+    (settings.models_dir / "not-a-model").mkdir()
+    with run_server(settings) as live:
+        items = live.client.get("/v1/models").json()["items"]
+        mine = next(m for m in items if m["name"] == "cp-x")
+        assert mine["env_id"] == "CartPole-v1" and mine["source"] == "models_dir"
+        assert mine["action_names"] == ["LEFT", "RIGHT"]
+        assert mine["observation_shape"] == [4] and mine["observation_dtype"] == "float32"
+        assert "not-a-model" not in {m["name"] for m in items}
+        one = live.client.get("/v1/models/cp-x").json()
+        assert one["metadata"]["format_version"] == 1
+        assert live.client.get("/v1/models/nope").status_code == 404
+        filtered = live.client.get("/v1/models", params={"env_id": "Acrobot-v1"}).json()
+        assert filtered["items"] == []
+
+
+def test_shipped_cartpole_executor_serves_the_first_request(live_server: LiveServer) -> None:
+    """On a fresh data directory the shipped cartpole-dqn is registered and used by default."""
+    c = live_server.client
+    shipped = c.get("/v1/models/cartpole-dqn").json()
+    assert shipped["source"] == "shipped" and shipped["env_id"] == "CartPole-v1"
+    e = c.post("/v1/episodes", json={"env_id": "CartPole-v1", "seed": 0}).json()
+    e = wait_episode(c, e["id"])
+    assert e["status"] == "succeeded" and e["model"] == "cartpole-dqn" and not e["untrained"]
+    assert e["raw_return"] >= 475  # the shipped executor balances the pole (greedy, seed 0)
