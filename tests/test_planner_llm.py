@@ -106,7 +106,11 @@ GOOD_ANALYSIS = Analysis(
     findings=list(DIGEST.findings),
     suggestions=[
         Suggestion(target="reward_spec", reward_spec=GOOD_REWARD, rationale="Denser signal."),
-        Suggestion(target="hyperparameters", hyperparameters={"eps_end": 0.2}, rationale="More."),
+        Suggestion(
+            target="hyperparameters",
+            hyperparameters={"exploration_final_eps": 0.2},
+            rationale="More.",
+        ),
     ],
     narrative="The car never reaches the flag.",
 )

@@ -1,0 +1,276 @@
+"""``/v1/jobs``: submit training and curriculum jobs, watch them (SSE), cancel them.
+
+Jobs never run here: ``POST`` stores the validated spec as a ``queued`` job and wakes the
+supervisor (started by :func:`lifespan`), which runs it in a worker process or on Ray. Everything
+a route returns is read from the store, so it survives a restart of the service.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, FastAPI, Header, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import StreamingResponse
+from pydantic import BaseModel, Field
+
+from api.deps import StoreDep
+from api.errors import ProblemError, not_found, unprocessable
+from hybrid_agent.planner.protocol import PlannerCall
+from hybrid_agent.store import JobEventRow, JobRow
+from hybrid_agent.store.jobs import TERMINAL, JobRepository
+from hybrid_agent.training.spec import JobSpec
+from hybrid_agent.training.supervisor import JobSupervisor, SupervisorOptions
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+SSE_POLL_S = 0.25
+SSE_KEEPALIVE_S = 15.0
+SSE_BATCH = 500
+
+
+class JobPublic(BaseModel):
+    id: str
+    kind: str
+    env_id: str
+    status: JobStatus
+    attempt: int = Field(description="Attempts started so far (resumes count).")
+    cancel_requested: bool
+    progress: dict[str, Any] = Field(
+        description="Latest: step, total_steps, sps, eta_s, recent_mean_raw_return, epsilon, "
+        "loss, q_mean, stage, stage_index, stage_step, last_eval, checkpoint_step."
+    )
+    transitions: list[dict[str, Any]] = Field(
+        description="Stage transitions so far, each with the metric that triggered it."
+    )
+    checkpoint_path: str | None
+    model_name: str | None = Field(description="Registered in /v1/models on success.")
+    error: str | None
+    spec: dict[str, Any]
+    created_at: datetime
+    updated_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    heartbeat_at: datetime | None
+
+
+class JobList(BaseModel):
+    items: list[JobPublic]
+    total: int
+    limit: int
+    offset: int
+
+
+class JobEvent(BaseModel):
+    seq: int
+    ts: datetime
+    type: str
+    data: dict[str, Any]
+
+    @classmethod
+    def from_row(cls, row: JobEventRow) -> JobEvent:
+        return cls(seq=row.seq, ts=row.ts, type=row.type, data=row.data)
+
+
+class JobRecord(BaseModel):
+    """What a job measured, each step once (records re-run after a resume are superseded)."""
+
+    metrics: list[JobEvent]
+    transitions: list[JobEvent]
+    stages: list[JobEvent]
+    analyses: list[JobEvent]
+
+
+class PlannerCallList(BaseModel):
+    items: list[PlannerCall]
+
+
+def _public(repo: JobRepository, row: JobRow) -> JobPublic:
+    transitions = [e.data for e in repo.record(row.id, types=("stage_transition",))]
+    return JobPublic(
+        id=row.id,
+        kind=row.kind,
+        env_id=str(row.spec.get("env_id", "")),
+        status=row.status,
+        attempt=row.attempt,
+        cancel_requested=row.cancel_requested,
+        progress=row.progress,
+        transitions=transitions,
+        checkpoint_path=row.checkpoint_path,
+        model_name=row.model_name,
+        error=row.error,
+        spec=row.spec,
+        created_at=row.created_at,
+        updated_at=row.updated_at,
+        started_at=row.started_at,
+        finished_at=row.finished_at,
+        heartbeat_at=row.heartbeat_at,
+    )
+
+
+def _job(repo: JobRepository, job_id: str) -> JobRow:
+    row = repo.get(job_id)
+    if row is None:
+        raise not_found("job", job_id)
+    return row
+
+
+def _wake(request: Request) -> None:
+    supervisor: JobSupervisor | None = getattr(request.app.state, "jobs", None)
+    if supervisor is not None:
+        supervisor.wake()
+
+
+@router.post("", name="create_job", status_code=202, response_model=JobPublic)
+def create_job(spec: JobSpec, store: StoreDep, request: Request, response: Response) -> JobPublic:
+    """Queue a job; it starts when a worker slot is free (``settings.max_concurrent_jobs``)."""
+    repo = JobRepository(store)
+    row = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json"))
+    _wake(request)
+    response.headers["Location"] = f"/v1/jobs/{row.id}"
+    return _public(repo, row)
+
+
+@router.get("", name="list_jobs", response_model=JobList)
+def list_jobs(
+    store: StoreDep,
+    status: Annotated[JobStatus | None, Query(description="Only jobs in this state.")] = None,
+    kind: Annotated[Literal["train", "curriculum"] | None, Query()] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> JobList:
+    repo = JobRepository(store)
+    rows, total = repo.find(status=status, kind=kind, limit=limit, offset=offset)
+    return JobList(items=[_public(repo, r) for r in rows], total=total, limit=limit, offset=offset)
+
+
+@router.get("/{job_id}", name="get_job", response_model=JobPublic)
+def get_job(job_id: str, store: StoreDep) -> JobPublic:
+    repo = JobRepository(store)
+    return _public(repo, _job(repo, job_id))
+
+
+@router.post("/{job_id}/cancel", name="cancel_job", status_code=202, response_model=JobPublic)
+def cancel_job(job_id: str, store: StoreDep, request: Request) -> JobPublic:
+    """Cancel: a queued job at once; a running one stops at its next report and checkpoints."""
+    repo = JobRepository(store)
+    before = _job(repo, job_id)
+    if before.status in TERMINAL:
+        raise ProblemError(409, f"job {job_id!r} is already {before.status}", kind="conflict")
+    row = repo.request_cancel(job_id)
+    assert row is not None
+    _wake(request)
+    return _public(repo, row)
+
+
+@router.get("/{job_id}/record", name="get_job_record", response_model=JobRecord)
+def get_job_record(job_id: str, store: StoreDep) -> JobRecord:
+    repo = JobRepository(store)
+    _job(repo, job_id)
+    rows = repo.record(job_id)
+
+    def of(type: str) -> list[JobEvent]:
+        return [JobEvent.from_row(r) for r in rows if r.type == type]
+
+    return JobRecord(
+        metrics=of("metric"),
+        transitions=of("stage_transition"),
+        stages=of("stage_started"),
+        analyses=of("stage_analysis"),
+    )
+
+
+@router.get(
+    "/{job_id}/planner-calls", name="list_job_planner_calls", response_model=PlannerCallList
+)
+def list_job_planner_calls(job_id: str, store: StoreDep) -> PlannerCallList:
+    repo = JobRepository(store)
+    _job(repo, job_id)
+    return PlannerCallList(items=repo.planner_calls(job_id))
+
+
+def _sse(row: JobEventRow) -> str:
+    data = json.dumps({"seq": row.seq, "ts": row.ts.isoformat(), **row.data}, separators=(",", ":"))
+    return f"id: {row.seq}\nevent: {row.type}\ndata: {data}\n\n"
+
+
+def _is_final(row: JobEventRow) -> bool:
+    return row.type == "status" and row.data.get("status") in TERMINAL
+
+
+@router.get(
+    "/{job_id}/events",
+    name="stream_job_events",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}},
+)
+async def stream_job_events(
+    job_id: str,
+    store: StoreDep,
+    request: Request,
+    last_event_id: Annotated[str | None, Header()] = None,
+    after: Annotated[int | None, Query(ge=0, description="Start after this seq.")] = None,
+    follow: Annotated[bool, Query(description="Keep streaming until the job ends.")] = True,
+) -> StreamingResponse:
+    """Server-sent events in ``seq`` order; ``id:`` is the seq, so ``Last-Event-ID`` resumes.
+
+    The stream ends after the job's final ``status`` event (or at once with ``follow=false``).
+    """
+    repo = JobRepository(store)
+    await run_in_threadpool(_job, repo, job_id)
+    if after is None and last_event_id is not None:
+        if not last_event_id.strip().isdigit():
+            raise unprocessable("header.last-event-id", "must be a non-negative integer (a seq)")
+        after = int(last_event_id)
+
+    async def stream() -> AsyncIterator[str]:
+        seq, quiet_since = after or 0, time.monotonic()
+        while True:
+            rows = await run_in_threadpool(repo.events, job_id, after=seq, limit=SSE_BATCH)
+            for row in rows:
+                yield _sse(row)
+                seq = row.seq
+                if _is_final(row):
+                    return
+            if rows:
+                quiet_since = time.monotonic()
+                continue
+            if not follow or await request.is_disconnected():
+                return
+            if time.monotonic() - quiet_since > SSE_KEEPALIVE_S:
+                quiet_since = time.monotonic()
+                yield ": keep-alive\n\n"
+            await asyncio.sleep(SSE_POLL_S)
+
+    return StreamingResponse(
+        stream(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    """Run the job supervisor for the app's lifetime (``api.routers.LIFESPANS``).
+
+    ``app.state.job_options`` (a :class:`SupervisorOptions`), when set before startup, tunes
+    it — tests use that for short heartbeat timeouts.
+    """
+    options: SupervisorOptions | None = getattr(app.state, "job_options", None)
+    # Off the event loop: with the Ray backend this connects to (or starts) a cluster.
+    supervisor = await run_in_threadpool(
+        JobSupervisor, store=app.state.store, settings=app.state.settings, options=options
+    )
+    app.state.jobs = supervisor
+    supervisor.start()
+    try:
+        yield
+    finally:
+        await run_in_threadpool(supervisor.stop)

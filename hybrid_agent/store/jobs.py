@@ -1,0 +1,267 @@
+"""Training jobs in the store: the job row, its append-only events, its planner calls.
+
+Lifecycle: :meth:`JobRepository.create` (``queued``) -> :meth:`claim` (``running``, attempt + 1)
+-> :meth:`finish` (``succeeded`` | ``failed`` | ``cancelled``), or :meth:`requeue` (back to
+``queued`` after a lost worker or a service shutdown; the next attempt resumes from the job's
+checkpoint). Every write a worker makes names its attempt, and a write from an attempt that is
+no longer the job's current one changes nothing — a worker presumed dead can't clobber its
+successor.
+
+Events carry the global ``step`` and the ``attempt`` that wrote them. When attempt *a* resumes
+from a checkpoint at step *s* it records ``resumed`` with ``from_step = s``; records of earlier
+attempts after step *s* were re-run by *a* and are superseded. :meth:`record` applies that rule,
+so the job's record keeps each step once and loses nothing that a checkpoint covers — without
+ever deleting or rewriting a row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from hybrid_agent.planner.protocol import PlannerCall
+from hybrid_agent.store.db import Store
+from hybrid_agent.store.episodes import planner_call_from_row, planner_call_row
+from hybrid_agent.store.models import JobEventRow, JobRow, PlannerCallRow, utcnow
+
+ACTIVE = ("queued", "running")
+TERMINAL = ("succeeded", "failed", "cancelled")
+RECORD_TYPES = ("metric", "stage_started", "stage_transition", "stage_analysis")
+_SEQ_RETRIES = 20
+
+
+class JobRepository:
+    def __init__(self, store: Store) -> None:
+        self.store = store
+
+    # ------------------------------------------------------------------ rows
+
+    def create(self, *, kind: str, spec: dict[str, Any], model_name: str | None = None) -> JobRow:
+        """A ``queued`` job and its first event, in one transaction."""
+        with self.store.begin() as s:
+            row = JobRow(kind=kind, spec=spec, status="queued", model_name=model_name)
+            s.add(row)
+            s.flush()
+            _append(s, row.id, "status", {"status": "queued"})
+        return row
+
+    def get(self, job_id: str) -> JobRow | None:
+        with self.store.read() as s:
+            return s.get(JobRow, job_id)
+
+    def find(
+        self,
+        *,
+        status: str | None = None,
+        kind: str | None = None,
+        limit: int = 50,
+        offset: int = 0,
+    ) -> tuple[list[JobRow], int]:
+        """Jobs newest first, and how many match in all."""
+        query = select(JobRow)
+        if status is not None:
+            query = query.where(JobRow.status == status)
+        if kind is not None:
+            query = query.where(JobRow.kind == kind)
+        with self.store.read() as s:
+            total = s.scalar(select(func.count()).select_from(query.subquery())) or 0
+            rows = s.scalars(
+                query.order_by(JobRow.created_at.desc(), JobRow.id).limit(limit).offset(offset)
+            ).all()
+        return list(rows), total
+
+    def with_status(self, *statuses: str) -> list[JobRow]:
+        """Jobs in these states, oldest first (the order queued jobs start in)."""
+        query = select(JobRow).where(JobRow.status.in_(statuses)).order_by(JobRow.created_at)
+        with self.store.read() as s:
+            return list(s.scalars(query).all())
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def claim(self, job_id: str) -> int | None:
+        """``queued`` -> ``running`` with the next attempt number; None if someone else won."""
+        now = utcnow()
+        values = {
+            "status": "running",
+            "attempt": JobRow.attempt + 1,
+            "heartbeat_at": now,
+            "started_at": func.coalesce(JobRow.started_at, now),
+            "worker_pid": None,
+        }
+        with self.store.begin() as s:
+            if not _set(s, job_id, None, ("queued",), values):
+                return None
+            attempt = s.scalar(select(JobRow.attempt).where(JobRow.id == job_id))
+            assert attempt is not None
+            _append(s, job_id, "status", {"status": "running", "attempt": attempt})
+        return attempt
+
+    def _update(
+        self,
+        job_id: str,
+        attempt: int | None,
+        *,
+        statuses: tuple[str, ...] = ACTIVE,
+        event: tuple[str, dict[str, Any]] | None = None,
+        **values: Any,
+    ) -> bool:
+        """Update the job if it is in ``statuses`` and ``attempt`` (when given) is still its
+        current one; append ``event`` in the same transaction when it was updated."""
+        for _ in range(_SEQ_RETRIES):
+            try:
+                with self.store.begin() as s:
+                    if not _set(s, job_id, attempt, statuses, values):
+                        return False
+                    if event is not None:
+                        _append(s, job_id, *event)
+                    return True
+            except IntegrityError:  # another writer took the seq (not on SQLite: see _append)
+                continue
+        raise RuntimeError(f"job {job_id}: could not append an event after {_SEQ_RETRIES} tries")
+
+    def set_worker(self, job_id: str, attempt: int, pid: int | None) -> bool:
+        return self._update(job_id, attempt, worker_pid=pid)
+
+    def heartbeat(self, job_id: str, attempt: int) -> bool:
+        """Mark the worker alive; False once this attempt no longer owns the job."""
+        return self._update(job_id, attempt, heartbeat_at=utcnow())
+
+    def set_progress(self, job_id: str, attempt: int, progress: dict[str, Any]) -> bool:
+        return self._update(job_id, attempt, progress=progress, heartbeat_at=utcnow())
+
+    def set_checkpoint(self, job_id: str, attempt: int, path: str) -> bool:
+        return self._update(job_id, attempt, checkpoint_path=path)
+
+    def finish(
+        self,
+        job_id: str,
+        status: str,
+        *,
+        attempt: int | None = None,
+        error: str | None = None,
+        model_name: str | None = None,
+        data: dict[str, Any] | None = None,
+        statuses: tuple[str, ...] = ACTIVE,
+    ) -> bool:
+        """Move the job to a terminal state with its final ``status`` event (once)."""
+        if status not in TERMINAL:
+            raise ValueError(f"status {status!r} is not one of {TERMINAL}")
+        values: dict[str, Any] = {"status": status, "finished_at": utcnow(), "error": error}
+        if model_name is not None:
+            values["model_name"] = model_name
+        payload = {"status": status, **({"error": error} if error else {}), **(data or {})}
+        return self._update(job_id, attempt, statuses=statuses, event=("status", payload), **values)
+
+    def requeue(self, job_id: str, *, attempt: int | None, reason: str) -> bool:
+        """Back to ``queued`` so the next attempt resumes from the checkpoint."""
+        event = ("status", {"status": "queued", "reason": reason})
+        return self._update(job_id, attempt, event=event, status="queued", worker_pid=None)
+
+    def request_cancel(self, job_id: str) -> JobRow | None:
+        """Cancel a queued job now; flag a running one (its worker stops and checkpoints)."""
+        reason = {"reason": "cancelled before it started"}
+        if not self.finish(job_id, "cancelled", data=reason, statuses=("queued",)):
+            flagged: tuple[str, dict[str, Any]] = ("cancel_requested", {})
+            self._update(job_id, None, statuses=("running",), event=flagged, cancel_requested=True)
+        return self.get(job_id)
+
+    def stale(self, *, older_than_s: float, now: datetime | None = None) -> list[JobRow]:
+        """Running jobs whose worker hasn't beaten for ``older_than_s`` seconds."""
+        limit = (now or utcnow()) - timedelta(seconds=older_than_s)
+        query = select(JobRow).where(JobRow.status == "running", JobRow.heartbeat_at < limit)
+        with self.store.read() as s:
+            return list(s.scalars(query).all())
+
+    # ------------------------------------------------------------------ events
+
+    def add_event(self, job_id: str, type: str, data: dict[str, Any]) -> int:
+        """Append an event with the job's next ``seq`` (retrying if another writer took it)."""
+        for _ in range(_SEQ_RETRIES):
+            try:
+                with self.store.begin() as s:
+                    return _append(s, job_id, type, data)
+            except IntegrityError:
+                continue
+        raise RuntimeError(f"job {job_id}: could not append an event after {_SEQ_RETRIES} tries")
+
+    def events(
+        self,
+        job_id: str,
+        *,
+        after: int = 0,
+        types: Iterable[str] | None = None,
+        limit: int | None = None,
+    ) -> list[JobEventRow]:
+        query = select(JobEventRow).where(JobEventRow.job_id == job_id, JobEventRow.seq > after)
+        if types is not None:
+            query = query.where(JobEventRow.type.in_(list(types)))
+        query = query.order_by(JobEventRow.seq)
+        if limit is not None:
+            query = query.limit(limit)
+        with self.store.read() as s:
+            return list(s.scalars(query).all())
+
+    def record(self, job_id: str, types: Iterable[str] = RECORD_TYPES) -> list[JobEventRow]:
+        """The job's record: events of ``types``, minus those a later attempt re-ran.
+
+        An event written by attempt *a* at step *s* is superseded when some attempt after *a*
+        resumed from a checkpoint before *s* (``resumed.from_step < s``).
+        """
+        wanted = set(types)
+        rows = self.events(job_id, types=wanted | {"resumed"})
+        resumes = [
+            (int(r.data["attempt"]), int(r.data["from_step"])) for r in rows if r.type == "resumed"
+        ]
+
+        def current(row: JobEventRow) -> bool:
+            attempt, step = row.data.get("attempt"), row.data.get("step")
+            if attempt is None or step is None:
+                return True
+            return not any(a > attempt and from_step < step for a, from_step in resumes)
+
+        return [r for r in rows if r.type in wanted and current(r)]
+
+    # ------------------------------------------------------------------ planner calls
+
+    def add_planner_call(self, job_id: str, call: PlannerCall) -> None:
+        with self.store.begin() as s:
+            last = s.scalar(
+                select(func.max(PlannerCallRow.seq)).where(PlannerCallRow.job_id == job_id)
+            )
+            row = planner_call_row(call, (last or 0) + 1)
+            row.job_id = job_id
+            s.add(row)
+
+    def planner_calls(self, job_id: str) -> list[PlannerCall]:
+        query = select(PlannerCallRow).where(PlannerCallRow.job_id == job_id)
+        with self.store.read() as s:
+            rows = s.scalars(query.order_by(PlannerCallRow.seq)).all()
+        return [planner_call_from_row(r) for r in rows]
+
+
+def _set(
+    s: Session, job_id: str, attempt: int | None, statuses: tuple[str, ...], values: dict[str, Any]
+) -> bool:
+    query = update(JobRow).where(JobRow.id == job_id, JobRow.status.in_(statuses))
+    if attempt is not None:
+        query = query.where(JobRow.attempt == attempt)
+    return bool(s.execute(query.values(**values)).rowcount)  # type: ignore[attr-defined]
+
+
+def _append(s: Session, job_id: str, type: str, data: dict[str, Any]) -> int:
+    """Append an event with the next ``seq`` inside ``s``'s transaction.
+
+    Two writers may read the same max: the unique (job_id, seq) constraint turns the loser's
+    commit into an IntegrityError, and callers retry. (On SQLite a transaction that has already
+    updated the job holds the database's write lock, so its read is current.)
+    """
+    last = s.scalar(select(func.max(JobEventRow.seq)).where(JobEventRow.job_id == job_id))
+    seq = (last or 0) + 1
+    s.add(JobEventRow(job_id=job_id, seq=seq, type=type, data=data))
+    s.flush()
+    return seq

@@ -1,0 +1,139 @@
+"""``hybrid-agent train --curriculum FILE|planner --backend local|ray``: a job from the CLI.
+
+``train_command`` hands over to :func:`run` when either flag is given (see :func:`wanted`). The
+job goes through the same store, supervisor, worker and curriculum runner as a job submitted
+over HTTP, so it is listed by the service, resumable, and registers its model on success.
+Ctrl-C asks the job to cancel (it stops at a checkpoint); a second Ctrl-C leaves it running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+POLL_S = 1.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("jobs (run through the job system; both imply it)")
+    group.add_argument(
+        "--curriculum",
+        metavar="FILE|planner",
+        help="A curriculum job: stages from a JSON file, or asked of the planner.",
+    )
+    group.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        help="Run as a job in a worker process (local) or as a Ray task (ray).",
+    )
+    group.add_argument(
+        "--reward", metavar="FILE|planner", help="Reward spec from a JSON file, or the planner's."
+    )
+    group.add_argument("--model-name", help="Name in the model registry (default job-<id>).")
+
+
+def wanted(args: argparse.Namespace) -> bool:
+    return bool(args.curriculum or args.backend)
+
+
+def spec_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """A JobSpec body from the train command's flags, layered as ``train`` layers them:
+    the preset, then the config file's fields, then each ``--set`` (validated by JobSpec)."""
+    from hybrid_agent.envs import env_family
+    from hybrid_agent.executor import PRESET_ENVS, parse_assignments
+    from hybrid_agent.executor.config import read_config_file
+    from hybrid_agent.training.train_command import DEFAULT_TOTAL_STEPS
+
+    config = read_config_file(args.config) if args.config is not None else {}
+    preset = args.preset or config.pop("preset", None)
+    config.update(parse_assignments(args.assignments))
+    env_id = args.env or PRESET_ENVS.get(preset or "")
+    if env_id is None:
+        raise ValueError("--env: give an env id or a --preset")
+    body: dict[str, Any] = {
+        "kind": "curriculum" if args.curriculum else "train",
+        "env_id": env_id,
+        "preset": preset,
+        "config": config,
+        "total_steps": args.total_steps or DEFAULT_TOTAL_STEPS[env_family(env_id)],
+        "seed": args.seed,
+        "model_name": args.model_name,
+    }
+    if args.curriculum:
+        body["curriculum"] = _file_or_planner(args.curriculum)
+    if args.reward:
+        body["reward"] = _file_or_planner(args.reward)
+    return body
+
+
+def _file_or_planner(value: str) -> Any:
+    return "planner" if value == "planner" else json.loads(Path(value).read_text())
+
+
+def run(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from hybrid_agent.config import get_settings
+    from hybrid_agent.store import open_store
+    from hybrid_agent.store.jobs import TERMINAL, JobRepository
+    from hybrid_agent.training.spec import JobSpec
+    from hybrid_agent.training.supervisor import JobSupervisor
+
+    if args.resume is not None:
+        message = "--resume is for plain runs; jobs resume from their checkpoints by themselves"
+        print(f"hybrid-agent train: {message}", file=sys.stderr)
+        return 2
+    try:
+        spec = JobSpec.model_validate(spec_from_args(args))
+    except (ValidationError, ValueError, OSError) as e:
+        print(f"hybrid-agent train: invalid job: {e}", file=sys.stderr)
+        return 2
+    overrides: dict[str, Any] = {}
+    if args.backend:
+        overrides["job_backend"] = args.backend
+    settings = get_settings(**overrides)
+    store = open_store(settings)
+    repo = JobRepository(store)
+    job_id = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json")).id
+    print(f"job {job_id} queued ({spec.kind}, {spec.env_id}, backend {settings.job_backend})")
+    supervisor = JobSupervisor(store=store, settings=settings)
+    supervisor.start()
+    interrupted = False
+    try:
+        while (job := repo.get(job_id)) is not None and job.status not in TERMINAL:
+            try:
+                time.sleep(POLL_S)
+            except KeyboardInterrupt:
+                if interrupted:
+                    raise
+                interrupted = True
+                print("\ncancelling (stops at a checkpoint; Ctrl-C again to leave it running)")
+                repo.request_cancel(job_id)
+            _print_progress(job.progress)
+    except KeyboardInterrupt:
+        print(f"\nleft job {job_id} running/queued; `hybrid-agent serve` resumes it")
+        return 130
+    finally:
+        supervisor.stop()
+        store.close()
+    assert job is not None
+    print(f"\njob {job_id} {job.status}" + (f": {job.error}" if job.error else ""))
+    if job.model_name:
+        print(f"model {job.model_name!r} registered")
+    return 0 if job.status == "succeeded" else 1
+
+
+def _print_progress(progress: dict[str, Any]) -> None:
+    if not progress:
+        return
+    ret = progress.get("recent_mean_raw_return")
+    sys.stderr.write(
+        f"\r{progress.get('step', 0)}/{progress.get('total_steps', '?')} steps | "
+        f"stage {progress.get('stage')} | {progress.get('sps', 0):.0f} sps | "
+        f"return {'-' if ret is None else f'{ret:.1f}'} | eps {progress.get('epsilon', 0):.3f} "
+    )
+    sys.stderr.flush()

@@ -1,0 +1,98 @@
+"""The DQN behind the curriculum runner's :class:`~hybrid_agent.training.curriculum.Learner`.
+
+A thin adapter: the runner owns evaluation and checkpoint cadence (so they happen at the same
+global steps on every attempt), so the DQN's own periodic eval and checkpoints are switched off,
+and the exploration schedule is fixed to the job's whole budget rather than to the first chunk
+the runner asks for.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from hybrid_agent.episode import EpisodeRecord
+from hybrid_agent.executor.dqn import DQN, TrainProgress
+from hybrid_agent.planner.schemas import CurriculumStage, RewardSpec
+from hybrid_agent.training.curriculum import EvalResult, ProgressCallback
+from hybrid_agent.training.spec import JobSpec
+
+RECORD_EVERY_N = 1_000_000  # digest episodes ask the rules planner once, at episode start
+
+
+class DQNLearner:
+    def __init__(self, dqn: DQN) -> None:
+        self.dqn = dqn
+
+    @classmethod
+    def create(cls, spec: JobSpec, *, run_dir: Path) -> DQNLearner:
+        config = spec.dqn_config().model_copy(update={"eval_every": 0, "checkpoint_every": 0})
+        dqn = DQN(config=config, env_id=spec.env_id, seed=spec.seed, run_dir=run_dir)
+        dqn.exploration_steps = config.exploration_horizon(spec.total_steps)
+        return cls(dqn)
+
+    @classmethod
+    def load(cls, checkpoint: Path, *, run_dir: Path) -> DQNLearner:
+        return cls(DQN.load(checkpoint, resume=True, run_dir=run_dir))
+
+    @property
+    def steps(self) -> int:
+        return self.dqn.num_timesteps
+
+    def learn(self, n_steps: int, *, callback: ProgressCallback) -> None:
+        def forward(progress: TrainProgress) -> bool:
+            return callback(progress) is not False
+
+        self.dqn.learn(n_steps, callback=forward)
+
+    def set_stage(
+        self, *, env_overrides: dict[str, Any], reward_spec: RewardSpec, epsilon: float | None
+    ) -> None:
+        self.dqn.set_stage(env_overrides=env_overrides, reward_spec=reward_spec, epsilon=epsilon)
+
+    def evaluate(self, n_episodes: int, *, epsilon: float | None, seed: int) -> EvalResult:
+        return EvalResult(returns=self.dqn.evaluate(n_episodes, epsilon=epsilon, seed=seed))
+
+    def save(self, path: Path) -> None:
+        self.dqn.save(path, include_state=True)
+
+    def save_model(self, path: Path) -> None:
+        """The final executor: weights and metadata only (what the model registry serves)."""
+        self.dqn.save(path, include_state=False)
+
+    def record_episodes(
+        self, stage: CurriculumStage, n_episodes: int, seed: int
+    ) -> list[EpisodeRecord]:
+        """Greedy episodes under ``stage``'s overrides, recorded for a failure analysis.
+
+        They act through a separate executor (own RNG) on their own env, so the training run
+        is not perturbed.
+        """
+        from hybrid_agent.agent import HybridAgent
+        from hybrid_agent.envs import describer_for, make_env
+        from hybrid_agent.executor.executor import Executor
+        from hybrid_agent.planner.rules import RulesPlanner
+
+        dqn = self.dqn
+        executor = Executor(
+            networks={"default": dqn.q_net}, action_names=dqn.action_names, seed=seed
+        )
+        agent = HybridAgent(
+            executor=executor,
+            planner=RulesPlanner(),
+            env_id=dqn.env_id,
+            action_names=dqn.action_names,
+            describer=describer_for(dqn.env_id),
+            every_n=RECORD_EVERY_N,
+            mode="sync",
+            explore=0.0,
+        )
+        overrides: dict[str, Any] = dict(stage.env_overrides)
+        env = make_env(dqn.env_id, **overrides)
+        try:
+            return [agent.run_episode(env, seed=seed + i) for i in range(n_episodes)]
+        finally:
+            env.close()
+
+    def close(self) -> None:
+        self.dqn.close()

@@ -1,0 +1,121 @@
+"""Between curriculum stages: a failure analysis of the last stage, and the planner's revision.
+
+The learner plays a few greedy episodes under the finished stage's overrides; the analysis
+detectors digest them; the planner answers with an :class:`~hybrid_agent.planner.schemas.Analysis`
+whose suggestions are structured data. :func:`apply_suggestions` applies the ones a running job
+can take — a new list of remaining stages, a reward spec for the next stage, an exploration
+floor — after the same env checks a submitted spec gets, and records why it skipped the rest.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from hybrid_agent.episode import EpisodeRecord
+from hybrid_agent.planner.protocol import Planner, PlannerCall
+from hybrid_agent.planner.schemas import Analysis, CurriculumStage, Suggestion
+from hybrid_agent.training.curriculum import Learner, Revision
+from hybrid_agent.training.spec import curriculum_problems, describe, reward_problems
+
+# Hyperparameter suggestions that map onto a stage: the end of the epsilon schedule becomes the
+# next stage's exploration floor. Others (network, target sync...) can't change mid-job.
+EPSILON_KEYS = ("exploration_final_eps",)
+DIGEST_EPISODES = 2
+
+
+def apply_suggestions(
+    analysis: Analysis, remaining: list[CurriculumStage], *, env_id: str, taken: set[str]
+) -> tuple[list[CurriculumStage], list[dict[str, Any]], list[dict[str, Any]]]:
+    """``remaining`` with the usable suggestions applied; and what was applied / skipped, why.
+
+    ``taken`` are the names of stages already run (a new stage may not reuse them).
+    """
+    stages = list(remaining)
+    applied: list[dict[str, Any]] = []
+    skipped: list[dict[str, Any]] = []
+
+    def skip(s: Suggestion, why: str) -> None:
+        skipped.append({"target": s.target, "rationale": s.rationale, "reason": why})
+
+    for s in analysis.suggestions:
+        if s.target == "curriculum" and s.curriculum is not None:
+            problems = curriculum_problems(s.curriculum, env_id)
+            reused = sorted(taken & {st.name for st in s.curriculum.stages})
+            if problems or reused:
+                skip(s, describe(problems) or f"stage names already used: {reused}")
+                continue
+            stages = list(s.curriculum.stages)
+        elif s.target == "reward_spec" and s.reward_spec is not None:
+            problems = reward_problems(("reward_spec",), s.reward_spec, env_id)
+            if problems:
+                skip(s, describe(problems))
+                continue
+            stages[0] = stages[0].model_copy(update={"reward": s.reward_spec})
+        elif s.target == "hyperparameters" and s.hyperparameters:
+            floor = next(
+                (s.hyperparameters[k] for k in EPSILON_KEYS if k in s.hyperparameters), None
+            )
+            if not isinstance(floor, float | int) or isinstance(floor, bool):
+                skip(s, f"can't change {sorted(s.hyperparameters)} in a running job")
+                continue
+            epsilon = max(float(floor), stages[0].epsilon or 0.0)
+            stages[0] = stages[0].model_copy(update={"epsilon": min(1.0, epsilon)})
+        else:
+            skip(s, f"{s.target} suggestions don't apply to training")
+            continue
+        applied.append({"target": s.target, "rationale": s.rationale})
+    return stages, applied, skipped
+
+
+class PlannerReviser:
+    """The :class:`~hybrid_agent.training.curriculum.Reviser` that asks a planner.
+
+    ``record(stage, n_episodes, seed)`` plays greedy episodes under the stage's overrides.
+    """
+
+    def __init__(
+        self,
+        *,
+        planner: Planner,
+        env_id: str,
+        record: Callable[[CurriculumStage, int, int], list[EpisodeRecord]],
+        on_call: Callable[[PlannerCall], None],
+        seed: int = 0,
+    ) -> None:
+        self.planner = planner
+        self.env_id = env_id
+        self.record = record
+        self.on_call = on_call
+        self.seed = seed
+
+    def revise(
+        self,
+        *,
+        learner: Learner,
+        done: list[CurriculumStage],
+        remaining: list[CurriculumStage],
+    ) -> Revision:
+        from hybrid_agent.analysis.digest import digest
+
+        finished = done[-1]
+        summary = digest(self.record(finished, DIGEST_EPISODES, self.seed))
+        planned = self.planner.analyze(summary)
+        self.on_call(planned.call)
+        stages, applied, skipped = apply_suggestions(
+            planned.value, remaining, env_id=self.env_id, taken={s.name for s in done}
+        )
+        return Revision(
+            stages=stages,
+            record={
+                "finished": finished.name,
+                "findings": [
+                    {"kind": f.kind, "severity": f.severity, "summary": f.summary}
+                    for f in planned.value.findings
+                ],
+                "applied": applied,
+                "skipped": skipped,
+                "narrative": planned.value.narrative[:1000],
+                "mean_raw_return": summary.mean_raw_return,
+            },
+        )

@@ -1,0 +1,242 @@
+"""One attempt of one job, in a worker process (local backend) or a Ray task.
+
+The entry point :func:`main` takes only strings (job id, attempt, settings as JSON), opens the
+store itself and reads the job's spec from it, so the same function runs in a spawned process
+or on a Ray node that shares the database. :func:`run_job` does the work and is what tests call
+in-process: plan the stages (asking the planner where the spec says ``planner``), build or
+resume the learner, run the curriculum, and finish the job — registering the executor in the
+model registry on success.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import traceback
+from pathlib import Path
+from typing import Any
+
+from pydantic import SecretStr
+
+from hybrid_agent.config import Settings
+from hybrid_agent.planner.protocol import Planner
+from hybrid_agent.planner.schemas import Curriculum, CurriculumStage, RewardSpec
+from hybrid_agent.store import ModelRegistry, Store, open_store
+from hybrid_agent.store.jobs import JobRepository
+from hybrid_agent.training.curriculum import CurriculumRunner, Outcome, RunnerState, RunResult
+from hybrid_agent.training.learner import DQNLearner
+from hybrid_agent.training.progress import StoreSink
+from hybrid_agent.training.revise import PlannerReviser
+from hybrid_agent.training.spec import JobSpec, curriculum_problems, describe, task_for
+
+log = logging.getLogger(__name__)
+MAX_ERROR_CHARS = 4000
+
+
+def job_dir(settings: Settings, job_id: str) -> Path:
+    return settings.data_dir.resolve() / "jobs" / job_id
+
+
+def settings_to_json(settings: Settings) -> str:
+    """Settings for a worker, secrets included and paths absolute (a Ray worker's cwd differs)."""
+
+    def plain(value: Any) -> Any:
+        if isinstance(value, SecretStr):
+            return value.get_secret_value()
+        if isinstance(value, Path):
+            return str(value.resolve())
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [plain(v) for v in value]
+        return value
+
+    data = plain(settings.model_dump())
+    data["database_url"] = settings.sqlalchemy_url
+    return json.dumps(data)
+
+
+def main(job_id: str, attempt: int, settings_json: str, *, sigterm: bool = True) -> None:
+    """Process / Ray task entry point; ``sigterm``: SIGTERM interrupts at a checkpoint (a Ray
+    worker leaves its signals to Ray)."""
+    settings = Settings.model_validate(json.loads(settings_json))
+    import torch
+
+    torch.set_num_threads(settings.torch_threads or 1)
+    store = open_store(settings, migrate_schema=False)
+    try:
+        run_job(store, settings, job_id, attempt, handle_sigterm=sigterm)
+    finally:
+        store.close()
+
+
+def run_job(
+    store: Store, settings: Settings, job_id: str, attempt: int, *, handle_sigterm: bool = False
+) -> Outcome | None:
+    """Run attempt ``attempt`` of the job; returns its outcome (None if it failed)."""
+    repo = JobRepository(store)
+    row = repo.get(job_id)
+    if row is None or row.attempt != attempt or row.status != "running":
+        log.warning("job %s attempt %s is not ours to run; leaving it", job_id, attempt)
+        return None
+    sink = StoreSink(repo, job_id, attempt)
+    if handle_sigterm:
+        signal.signal(signal.SIGTERM, lambda *_: sink.interrupt())
+    try:
+        repo.set_worker(job_id, attempt, os.getpid())
+        spec = JobSpec.model_validate(row.spec)
+        outcome, result = _run(spec, settings, job_id, row.checkpoint_path, sink)
+        sink.flush_progress(last_eval=result.state.last_eval)  # the final eval came after it
+        if outcome == "completed":
+            name = _register(store, settings, job_id, spec, result)
+            data = {"model": name, "step": result.state.step}
+            repo.finish(job_id, "succeeded", attempt=attempt, model_name=name, data=data)
+        elif outcome == "cancelled":
+            data = {"checkpoint": str(result.checkpoint), "step": result.state.step}
+            repo.finish(job_id, "cancelled", attempt=attempt, data=data)
+        else:
+            repo.requeue(job_id, attempt=attempt, reason="interrupted; resumes from checkpoint")
+        return outcome
+    except Exception as e:
+        log.exception("job %s failed", job_id)
+        detail = "".join(traceback.format_exception_only(type(e), e)).strip()
+        repo.finish(job_id, "failed", attempt=attempt, error=detail[:MAX_ERROR_CHARS])
+        return None
+    finally:
+        sink.close()
+
+
+def _run(
+    spec: JobSpec, settings: Settings, job_id: str, checkpoint: str | None, sink: StoreSink
+) -> tuple[Outcome, RunResult]:
+    from hybrid_agent.planner.factory import make_planner
+
+    planner = make_planner(
+        settings.planner, kind=spec.planner, cache_dir=settings.planner_cache_dir
+    )
+    run_dir = job_dir(settings, job_id)
+    if checkpoint is not None and Path(checkpoint).is_dir():
+        state = RunnerState.load(Path(checkpoint))
+        learner = DQNLearner.load(Path(checkpoint), run_dir=run_dir)
+        sink.event("resumed", state.step, {"from_step": state.step, "checkpoint": checkpoint})
+    else:
+        if sink.attempt > 1:  # an earlier attempt died before its first checkpoint
+            sink.event("resumed", 0, {"from_step": 0, "checkpoint": None})
+        state = RunnerState(stages=plan_stages(spec, planner, sink))
+        learner = DQNLearner.create(spec, run_dir=run_dir)
+    checkpoints = run_dir / "checkpoints"
+    mine = checkpoints / f"attempt_{sink.attempt}"
+    try:
+        result = _runner(spec, learner, state, sink, planner, mine).run()
+        if result.outcome == "completed":
+            learner.save_model(run_dir / "model")
+            for earlier in checkpoints.glob("attempt_*"):  # only the final checkpoint stays
+                if earlier != mine:
+                    shutil.rmtree(earlier, ignore_errors=True)
+    finally:
+        learner.close()
+    return result.outcome, result
+
+
+def _runner(
+    spec: JobSpec,
+    learner: DQNLearner,
+    state: RunnerState,
+    sink: StoreSink,
+    planner: Planner,
+    checkpoint_dir: Path,
+) -> CurriculumRunner:
+    reviser = None
+    if spec.kind == "curriculum" and spec.revise:
+        reviser = PlannerReviser(
+            planner=planner,
+            env_id=spec.env_id,
+            record=learner.record_episodes,
+            on_call=sink.planner_call,
+            seed=spec.seed,
+        )
+    schedule = spec.schedule()
+    return CurriculumRunner(
+        learner=learner,
+        state=state,
+        sink=sink,
+        total_steps=spec.total_steps,
+        eval_every=schedule.eval_every,
+        eval_episodes=schedule.eval_episodes,
+        eval_epsilon=schedule.eval_epsilon,
+        checkpoint_every=schedule.checkpoint_every,
+        checkpoint_dir=checkpoint_dir,
+        seed=spec.seed,
+        reviser=reviser,
+    )
+
+
+def plan_stages(spec: JobSpec, planner: Planner, sink: StoreSink) -> list[CurriculumStage]:
+    """The job's stages, each with its reward spec resolved (asking the planner where told)."""
+    task = task_for(spec.env_id).model_copy(update={"total_steps": spec.total_steps})
+    reward: RewardSpec | None
+    if spec.reward == "planner":
+        planned_reward = planner.reward_shaping(task)
+        sink.planner_call(planned_reward.call)
+        reward = planned_reward.value
+    else:
+        reward = (
+            spec.reward if isinstance(spec.reward, RewardSpec) else spec.dqn_config().reward_spec
+        )
+    if spec.kind == "train":
+        return [CurriculumStage(name="train", reward=reward, budget_steps=spec.total_steps)]
+    curriculum = spec.curriculum
+    if not isinstance(curriculum, Curriculum):
+        planned = planner.curriculum(task)
+        sink.planner_call(planned.call)
+        curriculum = planned.value
+        problems = curriculum_problems(curriculum, spec.env_id)
+        if problems:  # the planner's answer is data; data that doesn't fit is refused
+            raise ValueError(f"planner curriculum rejected: {describe(problems)}")
+        sink.event("curriculum_planned", 0, {"curriculum": curriculum.model_dump(mode="json")})
+    return [
+        s if s.reward is not None else s.model_copy(update={"reward": reward})
+        for s in curriculum.stages
+    ]
+
+
+def _metrics(state: RunnerState) -> dict[str, Any]:
+    evals = state.last_eval or []
+    return {
+        "steps": state.step,
+        "eval_mean_return": sum(evals) / len(evals) if evals else None,
+        "eval_returns": evals,
+        "stage_transitions": len(state.transitions),
+        "curriculum_revisions": state.revisions,
+    }
+
+
+def _register(
+    store: Store, settings: Settings, job_id: str, spec: JobSpec, result: RunResult
+) -> str:
+    name = spec.model_name or f"job-{job_id[:12]}"
+    state = result.state
+    ModelRegistry(store).register(
+        name=name,
+        path=job_dir(settings, job_id) / "model",
+        source="job",
+        metrics=_metrics(state),
+        lineage={
+            "job_id": job_id,
+            "kind": spec.kind,
+            "env_id": spec.env_id,
+            "seed": spec.seed,
+            "preset": spec.effective_preset,
+            "config": spec.dqn_config().model_dump(mode="json"),
+            "curriculum": [s.model_dump(mode="json") for s in state.stages],
+            "transitions": state.transitions,
+            "reward_spec": [
+                s.reward.model_dump(mode="json") if s.reward else None for s in state.stages
+            ],
+            "planner": spec.planner,
+        },
+    )
+    return name

@@ -1,0 +1,264 @@
+"""``/v1/jobs`` through a real uvicorn on loopback: validation, a curriculum job end to end with
+server-sent events, cancel conflicts, and a service restart that resumes a running job."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from fastapi import FastAPI
+from server_fixture import LiveServer, poll, run_server, server_settings_for, wait_episode
+
+from api.app import create_app
+from hybrid_agent.config import Settings
+from hybrid_agent.store import open_store
+from hybrid_agent.store.jobs import JobRepository
+from hybrid_agent.training.curriculum import RunnerState
+from hybrid_agent.training.supervisor import SupervisorOptions
+
+FAST = SupervisorOptions(poll_s=0.1, stale_after_s=5.0)
+SMALL = {"learning_starts": 100, "buffer_size": 5_000}
+
+
+def fast_app(settings: Settings) -> FastAPI:
+    app = create_app(settings)
+    app.state.job_options = FAST
+    return app
+
+
+@pytest.fixture(scope="module")
+def shared_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    settings = server_settings_for(tmp_path_factory.mktemp("jobs_api"))
+    with run_server(settings, app_factory=fast_app) as server:
+        yield server
+
+
+def sse(client: httpx.Client, job_id: str, **headers: str) -> list[dict[str, Any]]:
+    """Every event of the stream (it ends after the job's final status), parsed."""
+    events: list[dict[str, Any]] = []
+    current: dict[str, Any] = {}
+    with client.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers, timeout=180) as r:
+        assert r.status_code == 200
+        assert r.headers["content-type"].startswith("text/event-stream")
+        for line in r.iter_lines():
+            if line.startswith("id: "):
+                current["id"] = int(line[4:])
+            elif line.startswith("event: "):
+                current["event"] = line[7:]
+            elif line.startswith("data: "):
+                current["data"] = json.loads(line[6:])
+            elif line == "" and current:
+                events.append(current)
+                current = {}
+    return events
+
+
+def wait_job(client: httpx.Client, job_id: str, until: Any, timeout_s: float = 180) -> Any:
+    return poll(lambda: client.get(f"/v1/jobs/{job_id}").json(), until, timeout_s=timeout_s)
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({"env_id": "Nope-v0", "total_steps": 1000}, "body.env_id"),
+        ({"env_id": "ALE/Nope-v5", "total_steps": 1000}, "body.env_id"),
+        ({"env_id": "CartPole-v1", "total_steps": 10}, "body.total_steps"),
+        (
+            {"env_id": "CartPole-v1", "total_steps": 1000, "config": {"learning_rate": 5}},
+            "body.config.learning_rate",
+        ),
+        (
+            {"env_id": "CartPole-v1", "total_steps": 1000, "config": {"lr": 0.1}},
+            "body.config.lr",
+        ),
+        (
+            {
+                "env_id": "CartPole-v1",
+                "total_steps": 1000,
+                "reward": {"terms": [{"signal": "action", "weight": 1, "action": "JUMP"}]},
+            },
+            "body.reward.terms.0.action",
+        ),
+        (
+            {
+                "env_id": "CartPole-v1",
+                "kind": "curriculum",
+                "total_steps": 1000,
+                "curriculum": {
+                    "stages": [
+                        {"name": "a", "budget_steps": 500, "env_overrides": {"goal_velocity": 0.1}}
+                    ]
+                },
+            },
+            "body.curriculum.stages.0.env_overrides",
+        ),
+        (
+            {"env_id": "CartPole-v1", "total_steps": 1000, "curriculum": "planner"},
+            "body.curriculum",
+        ),
+        ({"env_id": "CartPole-v1", "total_steps": 1000, "priority": 1}, "body.priority"),
+    ],
+)
+def test_bad_specs_are_422_problems_naming_the_field(
+    shared_server: LiveServer, body: dict[str, Any], field: str
+) -> None:
+    r = shared_server.client.post("/v1/jobs", json=body)
+    assert r.status_code == 422
+    assert r.headers["content-type"] == "application/problem+json"
+    problem = r.json()
+    assert problem["status"] == 422 and problem["instance"] == "/v1/jobs"
+    assert field in [e["field"] for e in problem["errors"]], problem
+    assert shared_server.client.get("/v1/jobs").json()["total"] == 0  # nothing stored
+
+
+def test_curriculum_job_runs_with_sse_in_order_and_registers_its_model(tmp_path: Path) -> None:
+    with run_server(server_settings_for(tmp_path), app_factory=fast_app) as server:
+        c = server.client
+        r = c.post(
+            "/v1/jobs",
+            json={
+                "kind": "curriculum",
+                "env_id": "MountainCar-v0",
+                "curriculum": "planner",
+                "total_steps": 1_500,
+                "seed": 1,
+                "config": SMALL,
+                "eval": {"every_steps": 300, "episodes": 2},
+                "model_name": "mc-curriculum",
+            },
+        )
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert r.headers["location"] == f"/v1/jobs/{job['id']}"
+        assert job["status"] in ("queued", "running") and job["kind"] == "curriculum"
+
+        events = sse(c, job["id"])
+        seqs = [e["id"] for e in events]
+        assert seqs == list(range(1, len(events) + 1))  # in order, none skipped
+        assert all(e["data"]["seq"] == e["id"] for e in events)
+        assert events[0]["event"] == "status" and events[0]["data"]["status"] == "queued"
+        assert events[-1]["event"] == "status" and events[-1]["data"]["status"] == "succeeded"
+        steps = [e["data"]["step"] for e in events if e["event"] in ("metric", "progress")]
+        assert steps == sorted(steps)  # one attempt: progress only moves forward
+
+        # The rules planner's MountainCar curriculum: shaped -> less_shaping -> raw, each ended
+        # by its budget here (40/30/30 % of 1500 steps), recorded with the rule's metric.
+        moves = [e["data"] for e in events if e["event"] == "stage_transition"]
+        assert [(m["from_stage"], m["to_stage"], m["step"]) for m in moves] == [
+            ("shaped", "less_shaping", 600),
+            ("less_shaping", "raw", 1_050),
+            ("raw", None, 1_500),
+        ]
+        assert all(m["metric"] == "eval_mean_return" and m["value"] <= -100 for m in moves)
+        assert moves[0]["reason"] == "budget" and moves[0]["threshold"] == -180.0
+        analyses = [e["data"] for e in events if e["event"] == "stage_analysis"]
+        assert [a["finished"] for a in analyses] == ["shaped", "less_shaping"]
+
+        done = c.get(f"/v1/jobs/{job['id']}").json()
+        assert done["status"] == "succeeded" and done["model_name"] == "mc-curriculum"
+        assert done["progress"]["step"] == 1_500 and len(done["transitions"]) == 3
+        record = c.get(f"/v1/jobs/{job['id']}/record").json()
+        assert [m["data"]["step"] for m in record["metrics"]] == [300, 600, 900, 1050, 1200, 1500]
+        assert done["progress"]["last_eval"] == record["metrics"][-1]["data"]["eval_returns"]
+        calls = c.get(f"/v1/jobs/{job['id']}/planner-calls").json()["items"]
+        assert [x["capability"] for x in calls] == ["curriculum", "analyze", "analyze"]
+        assert all(x["backend"] == "rules" for x in calls)
+
+        model = c.get("/v1/models/mc-curriculum").json()
+        assert model["env_id"] == "MountainCar-v0" and model["source"] == "job"
+        assert model["steps_trained"] == 1_500
+        assert model["lineage"]["job_id"] == job["id"]
+        assert [s["name"] for s in model["lineage"]["curriculum"]] == [
+            "shaped",
+            "less_shaping",
+            "raw",
+        ]
+        assert model["lineage"]["reward_spec"][0]["terms"][0]["signal"] == "potential"
+
+        # Episodes can use the registered executor by name.
+        r = c.post(
+            "/v1/episodes",
+            json={"env_id": "MountainCar-v0", "model": "mc-curriculum", "max_steps": 30, "seed": 0},
+        )
+        assert r.status_code == 202, r.text
+        episode = wait_episode(c, r.json()["id"])
+        assert episode["status"] == "succeeded" and episode["model"] == "mc-curriculum"
+        assert episode["length"] == 30
+
+        # Last-Event-ID resumes right after the given seq; ?after= does the same.
+        tail = sse(c, job["id"], **{"Last-Event-ID": str(seqs[-4])})
+        assert [e["id"] for e in tail] == seqs[-3:]
+        r = c.get(f"/v1/jobs/{job['id']}/events", params={"after": seqs[-2]})
+        assert r.text.count("\n\n") == 1 and f"id: {seqs[-1]}" in r.text
+
+        listed = c.get("/v1/jobs", params={"status": "succeeded"}).json()
+        assert listed["total"] == 1 and listed["items"][0]["id"] == job["id"]
+        assert c.get("/v1/jobs", params={"status": "running"}).json()["total"] == 0
+
+        r = c.post(f"/v1/jobs/{job['id']}/cancel")
+        assert r.status_code == 409 and r.headers["content-type"] == "application/problem+json"
+        r = c.get("/v1/jobs/nope")
+        assert r.status_code == 404 and r.json()["status"] == 404
+        r = c.get(f"/v1/jobs/{job['id']}/events", headers={"Last-Event-ID": "x"})
+        assert r.status_code == 422
+
+
+def test_a_restarted_service_resumes_the_running_job(tmp_path: Path) -> None:
+    settings = server_settings_for(tmp_path)
+    spec = {
+        "env_id": "CartPole-v1",
+        "total_steps": 1_000_000,  # far more than the test lets it run
+        "config": SMALL,
+        "eval": {"every_steps": 500, "episodes": 1},
+        "checkpoint_every": 500,
+    }
+    with run_server(settings, app_factory=fast_app) as server:
+        job_id = server.client.post("/v1/jobs", json=spec).json()["id"]
+        wait_job(server.client, job_id, lambda j: j["progress"].get("checkpoint_step"))
+    # Shutting down stopped the worker at a checkpoint and put the job back in the queue.
+    store = open_store(settings)
+    try:
+        between = JobRepository(store).get(job_id)
+        assert between is not None and between.status == "queued" and between.attempt == 1
+        assert between.checkpoint_path is not None
+        stopped_at = RunnerState.load(Path(between.checkpoint_path)).step
+    finally:
+        store.close()
+    with run_server(settings, app_factory=fast_app) as server:
+        c = server.client
+        moving = wait_job(
+            c, job_id, lambda j: j["attempt"] == 2 and j["progress"]["step"] > 500 + stopped_at
+        )
+        assert moving["status"] == "running"
+        assert c.post(f"/v1/jobs/{job_id}/cancel").status_code == 202
+        done = wait_job(c, job_id, lambda j: j["status"] not in ("queued", "running"), 60)
+        assert done["status"] == "cancelled"
+        events = sse(c, job_id)
+        statuses = [e["data"]["status"] for e in events if e["event"] == "status"]
+        assert statuses == ["queued", "running", "queued", "running", "cancelled"]
+        resumed = [e["data"] for e in events if e["event"] == "resumed"]
+        assert [(r["attempt"], r["from_step"]) for r in resumed] == [(2, stopped_at)]
+        record = c.get(f"/v1/jobs/{job_id}/record").json()["metrics"]
+        steps = [m["data"]["step"] for m in record]
+        assert steps == list(range(500, steps[-1] + 1, 500)) and steps[-1] > stopped_at
+        assert {m["data"]["attempt"] for m in record if m["data"]["step"] > stopped_at} == {2}
+
+
+def test_cancel_over_http_stops_the_job(tmp_path: Path) -> None:
+    with run_server(server_settings_for(tmp_path), app_factory=fast_app) as server:
+        c = server.client
+        spec = {"env_id": "CartPole-v1", "total_steps": 1_000_000, "config": SMALL}
+        job_id = c.post("/v1/jobs", json=spec).json()["id"]
+        r = c.post(f"/v1/jobs/{job_id}/cancel")
+        assert r.status_code == 202
+        assert r.json()["status"] == "cancelled" or r.json()["cancel_requested"]
+        done = wait_job(c, job_id, lambda j: j["status"] not in ("queued", "running"), 60)
+        assert done["status"] == "cancelled" and done["progress"].get("step", 0) < 1_000_000
+        final = sse(c, job_id)[-1]
+        assert final["event"] == "status" and final["data"]["status"] == "cancelled"
+        models = c.get("/v1/models").json()["items"]
+        assert all(m["source"] != "job" for m in models)  # a cancelled job registers nothing

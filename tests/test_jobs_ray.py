@@ -1,0 +1,64 @@
+"""The Ray backend end to end: a real local Ray (``ray.init(num_cpus=2)``) runs a short job that
+reports through the store like a local worker, and registers its model."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import ray
+
+from hybrid_agent.config import get_settings
+from hybrid_agent.store import ModelRegistry, open_store
+from hybrid_agent.store.jobs import JobRepository
+from hybrid_agent.training.ray_backend import RayBackend
+from hybrid_agent.training.spec import JobSpec
+from hybrid_agent.training.supervisor import JobSupervisor, SupervisorOptions
+
+
+@pytest.fixture(scope="module")
+def local_ray() -> Iterator[None]:
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_ray_backend_runs_a_job_end_to_end(local_ray: None, tmp_path: Path) -> None:
+    settings = get_settings(data_dir=tmp_path / "data", job_backend="ray", torch_threads=1)
+    store = open_store(settings)
+    repo = JobRepository(store)
+    spec = JobSpec(
+        env_id="CartPole-v1",
+        total_steps=1_500,
+        config={"learning_starts": 100, "buffer_size": 5_000},
+        eval={"every_steps": 500, "episodes": 2},
+        model_name="cartpole-on-ray",
+    )
+    job_id = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json")).id
+    supervisor = JobSupervisor(
+        store=store, settings=settings, options=SupervisorOptions(poll_s=0.1)
+    )
+    assert isinstance(supervisor.backend, RayBackend)  # chosen by settings.job_backend
+    supervisor.start()
+    try:
+        deadline = time.monotonic() + 180
+        while (job := repo.get(job_id)) is not None and job.status in ("queued", "running"):
+            assert time.monotonic() < deadline, job.progress
+            time.sleep(0.2)
+    finally:
+        supervisor.stop()
+
+    assert job is not None
+    assert job.status == "succeeded", job.error
+    assert job.attempt == 1 and job.progress["step"] == 1_500
+    # it ran in a Ray worker process, which reported its pid through the store
+    assert job.progress["worker"]["pid"] == job.worker_pid != os.getpid()
+    steps = [e.data["step"] for e in repo.record(job_id, types=["metric"])]
+    assert steps == [500, 1_000, 1_500]
+    model = ModelRegistry(store).get("cartpole-on-ray")
+    assert model is not None and model.meta["steps_trained"] == 1_500
+    assert model.lineage["job_id"] == job_id
+    store.close()
