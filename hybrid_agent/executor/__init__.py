@@ -33,6 +33,7 @@ from hybrid_agent.executor.replay import (
     load_replay,
     make_replay,
 )
+from hybrid_agent.executor.strategist import Strategist
 
 __all__ = [
     "DQN",
@@ -50,6 +51,7 @@ __all__ = [
     "Replay",
     "ReplayBuffer",
     "ReplaySample",
+    "Strategist",
     "TrainProgress",
     "build_q_network",
     "get_preset",

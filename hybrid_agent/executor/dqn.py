@@ -5,6 +5,7 @@ the replay, and every `train_freq` steps after `learning_starts` run `gradient_s
 (`Learner.update`), then the target update when `target_update_interval` steps have passed.
 Evaluation runs on separate env instances with its own RNG, so how often one evaluates never
 changes the training trajectory: a run is a function of (config, env, seed) alone.
+A `Strategist` passed to `learn` puts a planner's strategy on the training actions.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from hybrid_agent.executor.learner import Learner, UpdateStats
 from hybrid_agent.executor.metrics import MetricsLogger, ProgressLine
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.executor.replay import Replay, load_replay, make_replay
+from hybrid_agent.executor.strategist import Strategist
 from hybrid_agent.planner.schemas import RewardSpec, Strategy
 
 _RECENT_EPISODES = 100  # window of the rollout/* means, as in SB3
@@ -141,10 +143,15 @@ class DQN:
         *,
         callback: Callable[[TrainProgress], bool | None] | None = None,
         progress_bar: bool = False,
+        strategist: Strategist | None = None,
     ) -> DQN:
         """Train for `total_steps` more env steps (counters continue across calls).
 
         `callback` runs after every env step; returning False stops training there.
+        `strategist` gives a `Strategy` for each step, applied by `Executor.act` with the
+        schedule's epsilon as `explore` (a strategy's own epsilon overrides it; random actions
+        come from its allowed actions only); the transitions go to the replay as always.
+        Without one, acting takes the lean path. `learn` does not close the strategist.
         """
         if total_steps < 0:
             raise ValueError(f"total_steps: must be >= 0, got {total_steps}")
@@ -156,10 +163,12 @@ class DQN:
         end = self.num_timesteps + total_steps
         bar = ProgressLine(end) if progress_bar else None
         if self._obs is None:
-            self._obs = self.env.reset(seed=self._episode_seed())[0]
+            self._obs, info = self.env.reset(seed=self._episode_seed())
+            if strategist is not None:
+                strategist.episode_start(self.env, self._obs, info)
         while self.num_timesteps < end:
             epsilon = exploration.epsilon(self.num_timesteps)
-            self._collect(epsilon, exploration.temperature(self.num_timesteps))
+            self._collect(epsilon, exploration.temperature(self.num_timesteps), strategist)
             step = self.num_timesteps
             if step > cfg.learning_starts and step % cfg.train_freq == 0:
                 self._train_round()
@@ -178,14 +187,23 @@ class DQN:
             bar.close()
         return self
 
-    def _collect(self, epsilon: float, temperature: float | None) -> None:
+    def _collect(
+        self, epsilon: float, temperature: float | None, strategist: Strategist | None
+    ) -> None:
         obs = self._obs
         assert obs is not None
-        action = self.executor.select(obs, epsilon=epsilon, temperature=temperature)
+        episode = self._episode
+        if strategist is None:
+            action = self.executor.select(obs, epsilon=epsilon, temperature=temperature)
+        else:
+            strategy = strategist.before_step(self.env, obs, int(episode[2]))
+            result = self.executor.act(obs, strategy, explore=epsilon, temperature=temperature)
+            action = result.action
         next_obs, reward, terminated, truncated, info = self.env.step(action)
         self.replay.add(obs, action, float(reward), next_obs, terminated, truncated)
         self.num_timesteps += 1
-        episode = self._episode
+        if strategist is not None:
+            strategist.after_step(float(reward), info, action)
         episode[0] += info["raw_reward"]
         episode[1] += float(reward)
         episode[2] += 1
@@ -194,7 +212,9 @@ class DQN:
             self._recent_means = _column_means(self._recent)
             self.episodes += 1
             self._episode = [0.0, 0.0, 0]
-            next_obs = self.env.reset()[0]
+            next_obs, start_info = self.env.reset()
+            if strategist is not None:
+                strategist.episode_start(self.env, next_obs, start_info)
         self._obs = next_obs
 
     def _train_round(self) -> None:

@@ -13,6 +13,7 @@ from typing import Any
 
 from hybrid_agent.episode import EpisodeRecord
 from hybrid_agent.executor.dqn import DQN, TrainProgress
+from hybrid_agent.executor.strategist import Strategist
 from hybrid_agent.planner.schemas import CurriculumStage, RewardSpec
 from hybrid_agent.training.curriculum import EvalResult, ProgressCallback
 from hybrid_agent.training.spec import JobSpec
@@ -23,6 +24,7 @@ RECORD_EVERY_N = 1_000_000  # digest episodes ask the rules planner once, at epi
 class DQNLearner:
     def __init__(self, dqn: DQN) -> None:
         self.dqn = dqn
+        self.strategist: Strategist | None = None  # acts in every chunk's training episodes
 
     @classmethod
     def create(cls, spec: JobSpec, *, run_dir: Path) -> DQNLearner:
@@ -43,7 +45,7 @@ class DQNLearner:
         def forward(progress: TrainProgress) -> bool:
             return callback(progress) is not False
 
-        self.dqn.learn(n_steps, callback=forward)
+        self.dqn.learn(n_steps, callback=forward, strategist=self.strategist)
 
     def set_stage(
         self, *, env_overrides: dict[str, Any], reward_spec: RewardSpec, epsilon: float | None

@@ -27,6 +27,7 @@ Problem = tuple[tuple[str | int, ...], str]  # (loc, message)
 # What the curriculum runner measures (the DQN's evaluation reports returns, not lengths).
 MEASURED_METRICS = ("eval_mean_return", "train_mean_return")
 PresetName = Literal["cartpole", "videopinball"]
+StrategyMode = Literal["sync", "async"]  # hybrid_agent.agent.PlannerMode (spec stays torch-free)
 
 
 class EvalSchedule(BaseModel):
@@ -41,6 +42,27 @@ class EvalSchedule(BaseModel):
     episodes: int | None = Field(None, ge=1, le=100, description="Episodes per evaluation.")
     epsilon: float | None = Field(
         None, ge=0.0, le=1.0, description="Exploration while evaluating; null = the config's."
+    )
+
+
+class StrategyPlanning(BaseModel):
+    """A planner directs the executor during training episodes (its ``Strategy`` capability).
+
+    Asked at each training episode's start, on each lost life and every ``every_n`` steps, as
+    in a played episode. ``sync`` (the default) waits for each answer, so a job is a function
+    of its spec (with the LLM reply cache); ``async`` never waits and falls back to the rules
+    planner after ``deadline_s`` of wall-clock time (an evaluation between chunks counts).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    planner: PlannerKind = Field("rules", description="Who answers strategy requests.")
+    every_n: int = Field(
+        100, ge=1, le=100_000, description="Steps between periodic requests within an episode."
+    )
+    mode: StrategyMode = Field("sync", description="`sync` (reproducible) or `async`.")
+    deadline_s: float = Field(
+        2.0, gt=0.0, le=60.0, description="Async only: seconds before the rules planner answers."
     )
 
 
@@ -74,6 +96,9 @@ class JobSpec(BaseModel):
     )
     planner: PlannerKind = Field(
         "rules", description="Who answers `planner` requests and revises stages."
+    )
+    strategy: StrategyPlanning | None = Field(
+        None, description="A planner's strategies during training episodes; null = none."
     )
     revise: bool = Field(
         True,

@@ -31,6 +31,7 @@ from hybrid_agent.training.learner import DQNLearner
 from hybrid_agent.training.progress import StoreSink
 from hybrid_agent.training.revise import PlannerReviser
 from hybrid_agent.training.spec import JobSpec, curriculum_problems, describe, task_for
+from hybrid_agent.training.strategist import PlanningStrategist
 
 log = logging.getLogger(__name__)
 MAX_ERROR_CHARS = 4000
@@ -129,7 +130,10 @@ def _run(
         learner = DQNLearner.create(spec, run_dir=run_dir)
     checkpoints = run_dir / "checkpoints"
     mine = checkpoints / f"attempt_{sink.attempt}"
+    strategist: PlanningStrategist | None = None
     try:
+        strategist = _strategist(spec, settings, learner, planner, sink)
+        learner.strategist = strategist
         result = _runner(spec, learner, state, sink, planner, mine).run()
         if result.outcome == "completed":
             learner.save_model(run_dir / "model")
@@ -137,8 +141,33 @@ def _run(
                 if earlier != mine:
                     shutil.rmtree(earlier, ignore_errors=True)
     finally:
+        if strategist is not None:
+            strategist.close()
         learner.close()
     return result.outcome, result
+
+
+def _strategist(
+    spec: JobSpec, settings: Settings, learner: DQNLearner, planner: Planner, sink: StoreSink
+) -> PlanningStrategist | None:
+    """The spec's strategy planner on the training episodes, its calls recorded with the job."""
+    from hybrid_agent.planner.factory import make_planner
+
+    if spec.strategy is None:
+        return None
+    strategy = spec.strategy
+    if strategy.planner != spec.planner:
+        planner = make_planner(
+            settings.planner, kind=strategy.planner, cache_dir=settings.planner_cache_dir
+        )
+    return PlanningStrategist.for_dqn(
+        learner.dqn,
+        planner,  # the job's own when the kinds match: one LLM budget for the whole job
+        every_n=strategy.every_n,
+        mode=strategy.mode,
+        deadline_s=strategy.deadline_s,
+        on_call=sink.planner_call,
+    )
 
 
 def _runner(

@@ -1,0 +1,221 @@
+"""Strategies during training: the DQN's strategist seam, PlanningStrategist, and job specs
+with a ``strategy`` run end to end by a real local worker."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from hybrid_agent.config import Settings, get_settings
+from hybrid_agent.executor import DQN, load_config
+from hybrid_agent.planner.protocol import Planned, PlannerCall
+from hybrid_agent.planner.rules import RulesPlanner
+from hybrid_agent.planner.schemas import PlanningContext, Strategy
+from hybrid_agent.store import Store, open_store
+from hybrid_agent.store.jobs import JobRepository
+from hybrid_agent.training.spec import JobSpec
+from hybrid_agent.training.strategist import PlanningStrategist
+from hybrid_agent.training.supervisor import JobSupervisor, SupervisorOptions
+
+CARTPOLE = {"preset": "cartpole", "learning_starts": 100, "buffer_size": 2_000}
+FAST = SupervisorOptions(poll_s=0.1, stale_after_s=5.0, cancel_grace_s=30.0, stop_grace_s=30.0)
+
+
+class LeftOnly(RulesPlanner):
+    """Answers every strategy request with "only LEFT"; remembers what it was told."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.contexts: list[PlanningContext] = []
+
+    def strategy(self, ctx: PlanningContext) -> Planned[Strategy]:
+        self.contexts.append(ctx)
+        call = super().strategy(ctx).call
+        return Planned(Strategy(allowed_actions=["LEFT"], horizon=1_000, rationale="left"), call)
+
+
+def cartpole(seed: int, **config: Any) -> DQN:
+    return DQN(config=load_config({**CARTPOLE, **config}), env_id="CartPole-v1", seed=seed)
+
+
+def replay_arrays(dqn: DQN, path: Path) -> dict[str, np.ndarray]:
+    """The replay's contents, through its own (pickle-free) file format."""
+    dqn.replay.save(path)
+    with np.load(path, allow_pickle=False) as data:
+        return {name: data[name] for name in data.files if name != "meta"}
+
+
+def episode_lengths(arrays: dict[str, np.ndarray]) -> list[int]:
+    """Lengths of the episodes in the replay, the running one last."""
+    ends = np.flatnonzero(arrays["terminated"] | arrays["truncated"])
+    bounds = [0, *(ends + 1).tolist()]
+    lengths = np.diff(bounds).tolist()
+    if bounds[-1] < arrays["actions"].size:
+        lengths.append(arrays["actions"].size - bounds[-1])
+    return lengths
+
+
+# ---------------------------------------------------------------------- the DQN seam
+
+
+def test_the_strategy_decides_every_training_action(tmp_path: Path) -> None:
+    dqn = cartpole(seed=1)
+    planner, calls = LeftOnly(), list[PlannerCall]()
+    strategist = PlanningStrategist.for_dqn(dqn, planner, every_n=4, on_call=calls.append)
+    try:
+        dqn.learn(150, strategist=strategist)
+        dqn.learn(150, strategist=strategist)  # a job learns in chunks; episodes carry on
+    finally:
+        strategist.close()
+        dqn.close()
+    arrays = replay_arrays(dqn, tmp_path / "replay.npz")
+    assert arrays["actions"].size == 300 and dqn.learner.n_updates > 0
+    # epsilon is near 1 here: the random actions too come from the allowed ones only
+    assert set(arrays["actions"].tolist()) == {dqn.action_names.index("LEFT")}
+    # asked at each episode's start and every 4 steps of it, answered at once (sync)
+    lengths = episode_lengths(arrays)
+    expected = [step for length in lengths for step in range(0, length, 4)]
+    assert [c.requested_at_step for c in calls] == expected
+    assert [c.effective_step for c in calls] == expected
+    assert {c.capability for c in calls} == {"strategy"}
+    starts = [c for c in planner.contexts if c.event == "episode_start"]
+    assert len(starts) == len(lengths)
+    assert strategist.episodes == dqn.episodes + 1  # the first, then one per reset
+
+
+def test_lost_lives_and_rewards_reach_the_planner() -> None:
+    dqn = cartpole(seed=2)
+    planner = LeftOnly()
+    strategist = PlanningStrategist.for_dqn(dqn, planner, every_n=100)
+    obs = dqn.env.reset(seed=0)[0]
+    try:
+        strategist.episode_start(dqn.env, obs, {"lives": 3})
+        assert strategist.before_step(dqn.env, obs, 0) is not None
+        strategist.after_step(-1.0, {"raw_reward": 5.0, "lives": 2, "life_lost": True}, 1)
+        strategy = strategist.before_step(dqn.env, obs, 1)
+    finally:
+        strategist.close()
+        dqn.close()
+    assert strategy is not None and strategy.allowed_actions == ["LEFT"]
+    first, second = planner.contexts
+    assert (first.event, first.lives) == ("episode_start", 3)
+    assert (second.event, second.step, second.lives) == ("life_lost", 1, 2)
+    assert second.recent_rewards == [5.0]  # the game's reward, not the shaped one
+    assert second.recent_actions == {"LEFT": 0, "RIGHT": 1}
+    assert second.current is not None and second.current.allowed_actions == ["LEFT"]
+    names = ["cart_position", "cart_velocity", "pole_angle", "pole_angular_velocity"]
+    assert second.features == dict(zip(names, np.asarray(obs).tolist(), strict=True))
+
+
+@pytest.mark.parametrize("exploration", ["epsilon", "boltzmann"])
+def test_without_a_strategy_training_is_unchanged(tmp_path: Path, exploration: str) -> None:
+    """The default (lean) path, strategist=None, and a strategist whose strategies change
+    nothing (the rules planner on CartPole) give the same replay and weights, bit for bit."""
+    runs: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]] = []
+    calls: list[PlannerCall] = []
+    for how in ("default", "none", "neutral"):
+        dqn = cartpole(seed=7, exploration=exploration)
+        kwargs: dict[str, Any] = {} if how == "default" else {"strategist": None}
+        strategist = None
+        if how == "neutral":
+            strategist = PlanningStrategist.for_dqn(
+                dqn, RulesPlanner(), every_n=50, on_call=calls.append
+            )
+            kwargs = {"strategist": strategist}
+        dqn.learn(300, **kwargs)
+        dqn.learn(200, **kwargs)
+        if strategist is not None:
+            strategist.close()
+        dqn.close()
+        weights = {k: v.numpy().copy() for k, v in dqn.q_net.state_dict().items()}
+        runs.append((replay_arrays(dqn, tmp_path / f"{how}.npz"), weights))
+    assert len(calls) >= dqn.episodes > 0  # the neutral run did ask, once per episode at least
+    (replay, weights), *others = runs
+    for other_replay, other_weights in others:
+        assert replay.keys() == other_replay.keys()
+        assert all(np.array_equal(replay[k], other_replay[k]) for k in replay)
+        assert all(np.array_equal(weights[k], other_weights[k]) for k in weights)
+
+
+# ---------------------------------------------------------------------- jobs
+
+
+def test_bad_strategy_specs_name_the_field() -> None:
+    base = {"env_id": "CartPole-v1", "total_steps": 1_000}
+    bad = [
+        ({"every_n": 0}, ("strategy", "every_n")),
+        ({"every_n": 10**6}, ("strategy", "every_n")),
+        ({"mode": "later"}, ("strategy", "mode")),
+        ({"planner": "oracle"}, ("strategy", "planner")),
+        ({"deadline_s": 0}, ("strategy", "deadline_s")),
+        ({"every": 10}, ("strategy", "every")),
+    ]
+    for strategy, loc in bad:
+        with pytest.raises(ValidationError) as info:
+            JobSpec.model_validate({**base, "strategy": strategy})
+        assert [e["loc"] for e in info.value.errors()] == [loc], strategy
+    spec = JobSpec.model_validate({**base, "strategy": {}})
+    assert spec.strategy is not None
+    assert (spec.strategy.planner, spec.strategy.every_n, spec.strategy.mode) == (
+        "rules",
+        100,
+        "sync",
+    )
+    assert JobSpec.model_validate(base).strategy is None
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    return get_settings(data_dir=tmp_path / "data", torch_threads=1)
+
+
+@pytest.fixture
+def store(settings: Settings) -> Iterator[Store]:
+    store = open_store(settings)
+    yield store
+    store.close()
+
+
+def test_a_job_with_a_strategy_planner_records_its_strategy_calls(
+    store: Store, settings: Settings
+) -> None:
+    repo = JobRepository(store)
+    spec = JobSpec.model_validate(
+        {
+            "env_id": "CartPole-v1",
+            "total_steps": 600,
+            "seed": 4,
+            "config": {"learning_starts": 100, "buffer_size": 2_000},
+            "eval": {"every_steps": 300, "episodes": 2},
+            "strategy": {"planner": "rules", "every_n": 25},
+        }
+    )
+    job_id = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json")).id
+    supervisor = JobSupervisor(store=store, settings=settings, options=FAST)
+    supervisor.start()
+    try:
+        supervisor.wake()
+        deadline = time.monotonic() + 120
+        while (job := repo.get(job_id)) is not None and job.status in ("queued", "running"):
+            assert time.monotonic() < deadline, job.progress
+            time.sleep(0.1)
+    finally:
+        supervisor.stop()
+    assert job is not None and job.status == "succeeded", job.error if job else None
+    calls = repo.planner_calls(job_id)
+    assert calls and {c.capability for c in calls} == {"strategy"}
+    assert {c.backend for c in calls} == {"rules"} and {c.outcome for c in calls} == {"ok"}
+    # episode steps: each training episode asks at its start, then every 25 steps
+    assert all(c.requested_at_step == c.effective_step for c in calls)
+    assert all(c.requested_at_step is not None and c.requested_at_step % 25 == 0 for c in calls)
+    starts = sum(c.requested_at_step == 0 for c in calls)
+    episodes = job.progress["episodes"]
+    assert episodes > 0 and starts in (episodes, episodes + 1)  # + the one still running
+    assert len(repo.events(job_id, types=["planner_call"])) == len(calls)
+    assert job.progress["step"] == 600
