@@ -37,13 +37,6 @@ def random_pinball() -> EpisodeRecord:
     return pinball_episode(seed=4, explore=1.0)
 
 
-@pytest.fixture
-def store(tmp_path: Path) -> Iterator[Store]:
-    s = open_store(get_settings(data_dir=tmp_path / "data"))
-    yield s
-    s.close()
-
-
 def stored_episode(store: Store, record: EpisodeRecord) -> str:
     repo = EpisodeRepository(store)
     row = repo.create(

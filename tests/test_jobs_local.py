@@ -38,18 +38,6 @@ def wait_for(fetch: Callable[[], T], until: Callable[[T], bool], timeout_s: floa
 
 
 @pytest.fixture
-def settings(tmp_path: Path) -> Settings:
-    return get_settings(data_dir=tmp_path / "data", torch_threads=1)
-
-
-@pytest.fixture
-def store(settings: Settings) -> Iterator[Store]:
-    store = open_store(settings)
-    yield store
-    store.close()
-
-
-@pytest.fixture
 def supervisor(store: Store, settings: Settings) -> Iterator[JobSupervisor]:
     sup = JobSupervisor(store=store, settings=settings, options=FAST)
     sup.start()

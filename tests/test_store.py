@@ -32,13 +32,6 @@ from hybrid_agent.store import (
 from hybrid_agent.store.episodes import new_owner
 
 
-@pytest.fixture
-def store(tmp_path: Path) -> Store:
-    s = open_store(get_settings(data_dir=tmp_path / "data"))
-    yield s
-    s.close()
-
-
 def _record(n: int = 12, *, seed: int = 3) -> EpisodeRecord:
     rng = np.random.default_rng(seed)
     steps = {

@@ -4,7 +4,6 @@ with a ``strategy`` run end to end by a real local worker."""
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -12,12 +11,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from hybrid_agent.config import Settings, get_settings
+from hybrid_agent.config import Settings
 from hybrid_agent.executor import DQN, load_config
 from hybrid_agent.planner.protocol import Planned, PlannerCall
 from hybrid_agent.planner.rules import RulesPlanner
 from hybrid_agent.planner.schemas import PlanningContext, Strategy
-from hybrid_agent.store import Store, open_store
+from hybrid_agent.store import Store
 from hybrid_agent.store.jobs import JobRepository
 from hybrid_agent.training.spec import JobSpec
 from hybrid_agent.training.strategist import PlanningStrategist
@@ -168,18 +167,6 @@ def test_bad_strategy_specs_name_the_field() -> None:
         "sync",
     )
     assert JobSpec.model_validate(base).strategy is None
-
-
-@pytest.fixture
-def settings(tmp_path: Path) -> Settings:
-    return get_settings(data_dir=tmp_path / "data", torch_threads=1)
-
-
-@pytest.fixture
-def store(settings: Settings) -> Iterator[Store]:
-    store = open_store(settings)
-    yield store
-    store.close()
 
 
 def test_a_job_with_a_strategy_planner_records_its_strategy_calls(
