@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import secrets
 from typing import Annotated
 
@@ -25,15 +24,14 @@ from api.schemas import (
 )
 from api.validation import check_env_id, check_video_support
 from hybrid_agent.config import PlannerKind
-from hybrid_agent.store import EpisodeRepository, EpisodeRow
+from hybrid_agent.store import EpisodeRepository, EpisodeRow, is_id
 from hybrid_agent.video import MEDIA_TYPES
 
 router = APIRouter(prefix="/v1/episodes", tags=["episodes"])
-_ID = re.compile(r"^[0-9a-f]{32}$")
 
 
 def _row(episodes: EpisodeRepository, episode_id: str) -> EpisodeRow:
-    row = episodes.get(episode_id) if _ID.fullmatch(episode_id) else None
+    row = episodes.get(episode_id) if is_id(episode_id) else None
     if row is None:
         raise not_found("episode", episode_id)
     return row

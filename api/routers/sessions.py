@@ -46,16 +46,16 @@ from api.session_manager import (
 )
 from api.validation import check_env_id, parse_observation
 from hybrid_agent.planner import make_planner
+from hybrid_agent.store import is_id
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
-_ID = re.compile(r"^[0-9a-f]{32}$")
 SessionId = Annotated[str, Path(description="The id `create_session` returned.")]
 JSON = "application/json"
 
 
 def _session(sessions: SessionManager, session_id: str) -> Session:
     try:
-        if not _ID.fullmatch(session_id):
+        if not is_id(session_id):
             raise KeyError(session_id)
         return sessions.get(session_id)
     except KeyError:
@@ -321,7 +321,7 @@ def reset_session(
 )
 def delete_session(session_id: SessionId, sessions: SessionsDep, metrics: MetricsDep) -> Response:
     """Close the session and free what it holds."""
-    if not (_ID.fullmatch(session_id) and sessions.close(session_id)):
+    if not (is_id(session_id) and sessions.close(session_id)):
         raise not_found("session", session_id)
     metrics.sessions_open.set(len(sessions))
     return Response(status_code=status.HTTP_204_NO_CONTENT)

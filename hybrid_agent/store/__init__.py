@@ -19,6 +19,7 @@ from hybrid_agent.store.models import (
     ModelRow,
     PlannerCallRow,
     StrategyChangeRow,
+    is_id,
     new_id,
     utcnow,
 )
@@ -38,6 +39,7 @@ __all__ = [
     "Store",
     "StrategyChangeRow",
     "VideoFile",
+    "is_id",
     "migrate",
     "new_id",
     "open_store",

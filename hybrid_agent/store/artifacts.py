@@ -10,7 +10,6 @@ that references it is committed afterwards, and directories without such a row a
 from __future__ import annotations
 
 import os
-import re
 import shutil
 import tempfile
 import time
@@ -20,12 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-_ID = re.compile(r"^[0-9a-f]{32}$")
+from hybrid_agent.store.models import is_id
+
 STAGING_PREFIX = ".staging-"
 
 
 def _check_id(item_id: str) -> str:
-    if not _ID.fullmatch(item_id):
+    if not is_id(item_id):
         raise ValueError(f"not a store id: {item_id!r}")
     return item_id
 
@@ -100,7 +100,7 @@ class Artifacts:
             if not entry.is_dir() or entry.stat().st_mtime > cutoff:
                 continue
             staging = entry.name.startswith(STAGING_PREFIX)
-            if staging or not _ID.fullmatch(entry.name) or not is_referenced(entry.name):
+            if staging or not is_id(entry.name) or not is_referenced(entry.name):
                 shutil.rmtree(entry, ignore_errors=True)
                 removed.append(entry.name)
         return removed

@@ -8,6 +8,7 @@ models).
 
 from __future__ import annotations
 
+import re
 import uuid
 from datetime import UTC, datetime
 from typing import Any, ClassVar
@@ -38,6 +39,14 @@ def utcnow() -> datetime:
 
 def new_id() -> str:
     return uuid.uuid4().hex
+
+
+_ID = re.compile(r"^[0-9a-f]{32}$")
+
+
+def is_id(value: str) -> bool:
+    """Whether ``value`` has the form of :func:`new_id` (checked before any lookup or path)."""
+    return _ID.fullmatch(value) is not None
 
 
 class UTCDateTime(TypeDecorator[datetime]):
