@@ -79,8 +79,13 @@ class EpisodeRunner:
     def _play(self, episode_id: str, spec: EpisodeCreate, seed: int) -> None:
         resolved = self.executors.resolve(spec.env_id, spec.model)
         planner_settings = self.settings.planner
-        planner = make_planner(
-            planner_settings, kind=spec.planner.kind, cache_dir=self.settings.planner_cache_dir
+        options = spec.planner
+        planner = (
+            make_planner(
+                planner_settings, kind=options.kind, cache_dir=self.settings.planner_cache_dir
+            )
+            if options is not None
+            else None
         )
         env = make_env(
             spec.env_id, seed=seed, render_mode="rgb_array" if spec.record_video else None
@@ -92,9 +97,9 @@ class EpisodeRunner:
                 env_id=spec.env_id,
                 action_names=resolved.action_names,
                 describer=describer_for(spec.env_id),
-                every_n=spec.planner.every_n or planner_settings.every_n,
-                mode=spec.planner.mode,
-                deadline_s=spec.planner.deadline_s or planner_settings.deadline_s,
+                every_n=(options.every_n if options else None) or planner_settings.every_n,
+                mode=options.mode if options else "async",
+                deadline_s=(options.deadline_s if options else None) or planner_settings.deadline_s,
                 explore=spec.epsilon,
                 on_call=self.metrics.count_planner_call,
             )

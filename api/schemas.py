@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from hybrid_agent.config import PlannerKind
 from hybrid_agent.planner import PlannerCall, Strategy
+from hybrid_agent.planner.schemas import Name
 from hybrid_agent.store.models import EpisodeRow, ModelRow
 from hybrid_agent.store.models_registry import MODEL_NAME
 
@@ -106,7 +107,11 @@ class EpisodeCreate(_Request):
     model: ModelName | None = Field(
         None, description="Registered executor; default: the env's model, else untrained."
     )
-    planner: PlannerOptions = Field(default_factory=PlannerOptions)
+    planner: PlannerOptions | None = Field(
+        default_factory=PlannerOptions,
+        description="The planner directing the executor; null = the executor acts alone "
+        "(stored with planner kind `none`).",
+    )
     max_steps: int | None = Field(
         None, ge=1, le=200_000, description="Stop after this many steps (truncated)."
     )
@@ -292,6 +297,12 @@ class ActRequest(_Request):
     reward: float | None = Field(None, description="Reward received for the previous action.")
     lives: int | None = Field(None, ge=0, description="Lives left (a decrease = life lost).")
     episode_start: bool = Field(False, description="This observation starts a new episode.")
+    features: dict[Name, Annotated[float, Field(allow_inf_nan=False)]] | None = Field(
+        None,
+        max_length=64,
+        description="The describer's features of this observation (names as in the model's "
+        "`features`), measured by the caller; strategies' rules are evaluated on them.",
+    )
 
 
 class Decision(BaseModel):

@@ -109,8 +109,18 @@ class Session:
         reward: float | None = None,
         lives: int | None = None,
         episode_start: bool = False,
+        features: dict[str, float] | None = None,
     ) -> ActOutcome:
-        """Decide for an observation of the caller's env (``reward``: for the last action)."""
+        """Decide for an observation of the caller's env (``reward``: for the last action).
+
+        ``features``: the describer's features of this observation, measured by the caller
+        (a client-side Atari env has no emulator here to read); strategies' rules use them
+        and so does the planner. ValueError names an unknown feature.
+        """
+        names = self.agent.describer.feature_names if self.agent.describer is not None else []
+        unknown = sorted(set(features or {}) - set(names))
+        if unknown:
+            raise ValueError(f"features: unknown feature(s) {unknown}; this env has {names}")
         if episode_start and self.step_count > 0:
             self.start_episode()
         if reward is not None:
@@ -120,7 +130,10 @@ class Session:
             if self._lives is not None and lives < self._lives and self.planning is not None:
                 self.planning.signal("life_lost")
             self._lives = lives
-        self._observe(obs)
+        if features is not None:
+            self._features = dict(features)
+        else:
+            self._observe(obs)
         decision = self._decide(obs)
         self._taken(decision.result.action)
         return decision
@@ -190,7 +203,10 @@ class Session:
             strategy = self.planning.before_step(self.step_count, self._context)
             if self.planning.strategies:
                 source = self.planning.strategies[-1].source
-        result = self.agent.executor.act(obs, strategy, explore=self.agent.explore)
+        features = self._features if strategy is not None and strategy.rules else None
+        result = self.agent.executor.act(
+            obs, strategy, explore=self.agent.explore, features=features
+        )
         decision = ActOutcome(result, self.step_count, strategy, source)
         self.step_count += 1
         return decision
@@ -237,7 +253,8 @@ class SessionManager:
             )
         env_id = model.env_id
         env = None if client_env else make_env(env_id, seed=seed)
-        # Client-side Atari envs can't be described (features come from the emulator's RAM).
+        # Client-side Atari envs can't be described here (features come from the emulator's
+        # RAM): the caller sends them with each act. The agent still knows their names.
         describer = (
             describer_for(env_id)
             if env is not None or env_family(env_id) == "classic_control"
@@ -248,7 +265,7 @@ class SessionManager:
             planner=planner if planner is not None else RulesPlanner(),  # unused without one
             env_id=env_id,
             action_names=model.action_names,
-            describer=describer,
+            describer=describer if describer is not None else describer_for(env_id),
             every_n=every_n,
             mode=mode,
             deadline_s=deadline_s,

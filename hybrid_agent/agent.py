@@ -38,6 +38,7 @@ from hybrid_agent.planner.rules import RulesPlanner
 from hybrid_agent.planner.schemas import PlanningContext, PlanningEvent, Strategy
 
 PlannerMode = Literal["async", "sync"]
+NO_PLANNER = "none"  # the planner name recorded when the executor acts alone
 RECENT = 64  # rewards and actions shown to the planner
 MAX_VIDEO_FRAMES = 4000  # frames kept in memory; longer episodes keep every 2nd, 4th... frame
 
@@ -70,6 +71,7 @@ class Planning:
     planner: Planner
     action_names: list[str]
     skills: list[str]
+    features: list[str] | None = None  # describer feature names rules may use; None = unknown
     every_n: int = 100
     mode: PlannerMode = "async"
     deadline_s: float = 2.0
@@ -162,7 +164,7 @@ class Planning:
             if planner is self.fallback:
                 raise
             answer = self._fallback_answer(ctx, None, f"error: {e!r}")
-        problems = answer.value.problems(self.action_names, self.skills)
+        problems = answer.value.problems(self.action_names, self.skills, self.features)
         if problems and planner is not self.fallback:
             # Names the env or the registry doesn't know: the call (and its tokens) stays on
             # record, the rules answer instead.
@@ -273,13 +275,14 @@ class _Frames:
 
 
 class HybridAgent:
-    """Runs episodes: ``executor`` acts every step, ``planner`` directs it every N steps."""
+    """Runs episodes: ``executor`` acts every step, ``planner`` directs it every N steps
+    (``planner=None``: the executor acts alone, recorded as planner ``"none"``)."""
 
     def __init__(
         self,
         *,
         executor: Executor,
-        planner: Planner,
+        planner: Planner | None,
         env_id: str,
         action_names: list[str],
         describer: Describer | None = None,
@@ -308,10 +311,13 @@ class HybridAgent:
 
     def planning(self) -> Planning:
         """Fresh per-episode planning state with this agent's settings."""
+        if self.planner is None:
+            raise ValueError("planning: this agent has no planner")
         return Planning(
             planner=self.planner,
             action_names=self.action_names,
             skills=list(self.executor.skills),
+            features=self.describer.feature_names if self.describer is not None else None,
             every_n=self.every_n,
             mode=self.mode,
             deadline_s=self.deadline_s,
@@ -339,6 +345,7 @@ class HybridAgent:
             event=event,
             step=step,
             features=features,
+            feature_ranges=self.describer.feature_ranges if self.describer is not None else {},
             lives=lives,
             recent_rewards=rewards[-RECENT:],
             recent_actions={n: int(c) for n, c in zip(self.action_names, recent, strict=False)},
@@ -371,7 +378,7 @@ class HybridAgent:
         frames = _Frames() if record_frames else None
         if frames is not None:
             frames.add(env.render())
-        planning = self.planning()
+        planning = self.planning() if self.planner is not None else None
         rewards: list[float] = log.columns["rewards"]
         actions: list[int] = log.columns["actions"]
         features = self.describer.features(env, obs) if self.describer is not None else {}
@@ -386,7 +393,7 @@ class HybridAgent:
                 lives=lives if has_lives else None,
                 rewards=rewards,
                 actions=actions,
-                current=planning.current,
+                current=planning.current if planning is not None else None,
             )
 
         step = 0
@@ -397,8 +404,8 @@ class HybridAgent:
                     break
                 if should_stop is not None and should_stop():
                     raise EpisodeCancelled(f"stopped at step {step}")
-                strategy = planning.before_step(step, context)
-                result = self.executor.act(obs, strategy, explore=self.explore)
+                strategy = planning.before_step(step, context) if planning is not None else None
+                result = self.executor.act(obs, strategy, explore=self.explore, features=features)
                 hashed = obs_hash(obs)
                 obs, reward, terminated, truncated, info = env.step(result.action)
                 lives = int(info.get("lives", 0))
@@ -415,24 +422,25 @@ class HybridAgent:
                 )
                 if frames is not None:
                     frames.add(env.render())
-                if info.get("life_lost", False):
+                if info.get("life_lost", False) and planning is not None:
                     planning.signal("life_lost")
                 step += 1
         finally:
-            planning.finish()
+            if planning is not None:
+                planning.finish()
         steps, feats = log.arrays()
         return EpisodeRecord(
             env_id=self.env_id,
             model=model,
-            planner=self.planner.name,
+            planner=self.planner.name if self.planner is not None else NO_PLANNER,
             seed=seed,
             steps=steps,
             features=feats,
             action_names=self.action_names,
             terminated=bool(terminated),
             truncated=bool(truncated),
-            strategies=planning.strategies,
-            planner_calls=planning.calls,
+            strategies=planning.strategies if planning is not None else [],
+            planner_calls=planning.calls if planning is not None else [],
             frames=frames.frames if frames is not None else None,
             untrained_executor=untrained,
         )

@@ -87,21 +87,36 @@ def test_videopinball_run_fetch_video_and_strategy_in_actions(server: LiveServer
     assert e["action_names"][:2] == ["NOOP", "FIRE"]
     steps = c.get(e["links"]["steps"]).json()
     assert set(steps["lives"]) <= {1, 2, 3, 4, 5} and steps["lives"][0] > 0
-    assert {"ball_x", "ball_y", "score"} <= set(steps["features"])
-    # The rules planner launches the ball: only DOWN and FIRE while that strategy is in force.
+    assert {"ball_x", "ball_y", "score", "ball_on_plunger", "tilted"} <= set(steps["features"])
+    # The rules planner's strategy: never a nudge; while the ball waits on the plunger, its
+    # launch rule allows only DOWN and FIRE (rules are evaluated at every step).
     timeline = c.get(e["links"]["strategies"]).json()["items"]
-    launch = next(s for s in timeline if s["strategy"]["allowed_actions"])
-    assert set(launch["strategy"]["allowed_actions"]) == {"DOWN", "FIRE"}
-    assert launch["source"] == "rules" and launch["step"] >= launch["requested_at_step"]
-    ends = [s["step"] for s in timeline if s["step"] > launch["step"]]
-    end = min([*ends, launch["step"] + launch["strategy"]["horizon"], e["length"]])
-    allowed = {e["action_names"].index(a) for a in ("DOWN", "FIRE")}
-    assert end > launch["step"] and set(steps["actions"][launch["step"] : end]) <= allowed
+    first = next(s for s in timeline if s["strategy"]["rules"])
+    assert first["source"] == "rules" and first["step"] >= first["requested_at_step"]
+    assert first["strategy"]["rules"][0]["allowed_actions"] == ["DOWN", "FIRE"]
+    names, actions = e["action_names"], steps["actions"]
+    on_plunger = steps["features"]["ball_on_plunger"]  # after each step: decides the next one
+    launch = {names.index(a) for a in ("DOWN", "FIRE")}
+    nudges = {names.index(a) for a in ("UPFIRE", "RIGHTFIRE", "LEFTFIRE")}
+    judged = range(first["step"] + 1, e["length"])
+    assert all(actions[t] not in nudges for t in judged)
+    waiting = [t for t in judged if on_plunger[t - 1] == 1.0]
+    assert waiting and all(actions[t] in launch for t in waiting)
     video = c.get(e["links"]["video"])
     assert video.status_code == 200 and video.headers["content-type"] == "image/gif"
     gif = Image.open(io.BytesIO(video.content))
     assert gif.format == "GIF" and gif.n_frames == e["length"] + 1  # the reset frame + 1/step
     assert gif.size == (160, 210)
+
+
+def test_planner_null_runs_the_executor_alone(server: LiveServer) -> None:
+    c = server.client
+    e = run_episode(c, env_id="CartPole-v1", model="cp-random", seed=4, planner=None)
+    assert e["planner"]["kind"] == "none"
+    assert c.get(e["links"]["strategies"]).json()["items"] == []
+    assert c.get(e["links"]["planner_calls"]).json()["items"] == []
+    listed = c.get("/v1/episodes", params={"planner": "none"}).json()["items"]
+    assert e["id"] in [x["id"] for x in listed]
 
 
 def test_list_filters_and_paginates(server: LiveServer) -> None:

@@ -167,10 +167,41 @@ def test_planner_strategy_in_force_in_a_server_env(server: LiveServer) -> None:
         planner={"kind": "rules", "mode": "sync", "every_n": 100},
     )
     assert s["planner"] == {"kind": "rules", "mode": "sync", "every_n": 100}
-    for _ in range(5):
+    for _ in range(5):  # the ball waits on the plunger: the launch rule holds
         d = c.post(s["links"]["step"]).json()
-        assert d["strategy"]["allowed_actions"] == ["DOWN", "FIRE"]
+        assert d["strategy"]["rules"][0]["allowed_actions"] == ["DOWN", "FIRE"]
         assert d["strategy_source"] == "rules" and d["action_name"] in ("DOWN", "FIRE")
+
+
+def test_client_sent_features_drive_the_rules(server: LiveServer) -> None:
+    """A client-side Atari env has no emulator here: the caller's features feed the rules."""
+    c = server.client
+    s = open_session(c, env_id="ALE/VideoPinball-v5", planner={"kind": "rules", "mode": "sync"})
+    obs = np.zeros((4, 84, 84), dtype=np.uint8).tolist()
+    base = {
+        "ball_x": 40.0,
+        "ball_y": 60.0,
+        "ball_vx": 0.0,
+        "ball_vy": 3.0,
+        "ball_on_plunger": 0.0,
+        "tilted": 0.0,
+        "lives": 3.0,
+    }
+    low_left = {**base, "ball_y": 175.0}
+    low_right = {**base, "ball_x": 120.0, "ball_y": 175.0}
+    plunger = {**base, "ball_x": 149.0, "ball_y": 132.0, "ball_on_plunger": 1.0}
+    for features, allowed in (
+        (low_left, {"LEFT"}),
+        (low_right, {"RIGHT"}),
+        (plunger, {"DOWN", "FIRE"}),
+    ):
+        r = c.post(s["links"]["act"], json={"observation": obs, "features": features})
+        assert r.status_code == 200, r.text
+        assert r.json()["action_name"] in allowed, (features, r.json())
+    r = c.post(s["links"]["act"], json={"observation": obs, "features": {"ball_z": 1.0}})
+    assert r.status_code == 422 and "ball_z" in r.json()["detail"]
+    r = c.post(s["links"]["act"], content=b'{"observation": [], "features": {"ball_x": NaN}}')
+    assert r.status_code == 422
 
 
 def test_unknown_env_model_and_planner_are_422(server: LiveServer) -> None:

@@ -23,7 +23,7 @@ VP = "ALE/VideoPinball-v5"
         (
             VP,
             VideoPinballDescriber,
-            ["ball_x", "ball_y", "left_flipper_y", "right_flipper_y", "score", "lives", "frame"],
+            list(VideoPinballDescriber.FEATURE_RANGES),
         ),
         ("ALE/Breakout-v5", AtariDescriber, ["lives", "frame"]),
         (
@@ -48,6 +48,8 @@ def test_feature_names(env_id: str, kind: type, names: list[str]) -> None:
     features = describer.features(env, obs)
     assert list(features) == names
     assert all(isinstance(v, float) for v in features.values())
+    for name, (low, high) in describer.feature_ranges.items():
+        assert name in names and low <= features[name] <= high, name
 
 
 def test_unknown_env_has_no_describer() -> None:
@@ -75,6 +77,8 @@ def test_video_pinball_features_follow_a_whole_random_episode() -> None:
         assert f["lives"] == info["lives"]
         assert f["frame"] == info["episode_frame_number"]
         positions.add((f["ball_x"], f["ball_y"]))
+        for name, (low, high) in describer.feature_ranges.items():
+            assert low <= f[name] <= high, (name, f[name])
     assert terminated and f["lives"] == 0.0
     assert total > 10_000  # the ten-thousands byte (52) was decoded too
     assert len(positions) > 200  # the ball travels all over the table
@@ -129,3 +133,76 @@ def test_classic_control_describer_names_the_observation() -> None:
     np.testing.assert_allclose(list(f.values()), obs, rtol=0, atol=0)
     assert f["cos_theta1"] == pytest.approx(float(obs[0]))
     assert f["theta2_dot"] == pytest.approx(float(obs[5]))
+
+
+def test_video_pinball_velocity_plunger_and_flipper_states_match_the_frames() -> None:
+    env = make_env(VP, seed=0, repeat_action_probability=0.0)
+    describer = describer_for(VP)
+    obs, _ = env.reset(seed=0)
+    f = describer.features(env, obs)
+    assert f["ball_on_plunger"] == 1.0 and (f["ball_vx"], f["ball_vy"]) == (0.0, 0.0)
+    assert describer.features(env, obs) == f  # asked twice about one frame: the same answer
+    previous = f
+    launched = False
+    for action in [5] * 12 + [1] * 2 + [0] * 40:  # pull, release, let it fly
+        obs, *_ = env.step(action)
+        f = describer.features(env, obs)
+        # Velocity is the position change of this agent step, exactly.
+        assert f["ball_vx"] == f["ball_x"] - previous["ball_x"]
+        assert f["ball_vy"] == f["ball_y"] - previous["ball_y"]
+        launched |= f["ball_on_plunger"] == 0.0
+        previous = f
+    assert launched and f["ball_on_plunger"] == 0.0
+    for held, name in ((4, "left_flipper_up"), (3, "right_flipper_up")):  # LEFT, RIGHT
+        obs, *_ = env.step(held)
+        obs, *_ = env.step(held)
+        f = describer.features(env, obs)
+        assert f[name] == 1.0
+        other = "right_flipper_up" if name == "left_flipper_up" else "left_flipper_up"
+        assert f[other] == 0.0
+    for _ in range(3):
+        obs, *_ = env.step(0)
+    f = describer.features(env, obs)
+    assert f["left_flipper_up"] == f["right_flipper_up"] == 0.0
+
+
+def _launch(env, describer):  # type: ignore[no-untyped-def]
+    obs, _ = env.reset(seed=0)
+    for action in [5] * 12 + [1] * 2:
+        obs, *_ = env.step(action)
+    return obs
+
+
+def test_held_nudges_fill_the_meter_and_tilt_the_table() -> None:
+    """FIRE + a direction fills the nudge meter; held, the table tilts and stops scoring."""
+    env = make_env(VP, seed=0, repeat_action_probability=0.0)
+    describer = describer_for(VP)
+    names = env.unwrapped.get_action_meanings()  # type: ignore[attr-defined]
+    for nudge in ("UPFIRE", "RIGHTFIRE", "LEFTFIRE"):
+        _launch(env, describer)
+        meters, tilted, score_at_tilt = [], None, None
+        for step in range(300):
+            obs, *_ = env.step(names.index(nudge))
+            f = describer.features(env, obs)
+            meters.append(f["nudge_meter"])
+            if f["tilted"] == 1.0 and tilted is None:
+                tilted, score_at_tilt = step, f["score"]
+        assert tilted is not None and tilted < 40, nudge
+        assert meters[tilted] == 8.0 and meters[0] < 8.0  # the meter filled up to the tilt
+        assert f["score"] == score_at_tilt  # a tilted table scores nothing
+    # A brief nudge raises the meter and it drains again: no tilt.
+    _launch(env, describer)
+    obs, *_ = env.step(names.index("UPFIRE"))
+    raised = describer.features(env, obs)["nudge_meter"]
+    for _ in range(20):
+        obs, *_ = env.step(names.index("NOOP"))
+        f = describer.features(env, obs)
+        assert f["tilted"] == 0.0
+    assert raised > 0.0 and f["nudge_meter"] == 0.0
+    # The flipper actions never move the meter.
+    _launch(env, describer)
+    for action in ("LEFT", "RIGHT", "UP", "NOOP", "FIRE") * 40:
+        obs, *_ = env.step(names.index(action))
+        f = describer.features(env, obs)
+        assert f["nudge_meter"] == 0.0 and f["tilted"] == 0.0
+    env.close()

@@ -13,6 +13,7 @@ from gymnasium import spaces
 from hybrid_agent.envs import (
     ENV_OVERRIDES,
     FireOnReset,
+    VideoPinballDescriber,
     action_names,
     env_family,
     make_env,
@@ -257,15 +258,8 @@ def test_task_info() -> None:
     vp = task_info(VP)
     assert vp.family == "atari" and vp.has_lives
     assert vp.action_names == action_names(make_env(VP))
-    assert vp.features == [
-        "ball_x",
-        "ball_y",
-        "left_flipper_y",
-        "right_flipper_y",
-        "score",
-        "lives",
-        "frame",
-    ]
+    assert vp.features == list(VideoPinballDescriber.FEATURE_RANGES)
+    assert {"ball_vx", "ball_vy", "ball_on_plunger", "nudge_meter", "tilted"} <= set(vp.features)
     assert vp.env_overrides == [
         "difficulty",
         "max_episode_steps",

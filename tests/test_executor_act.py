@@ -1,4 +1,4 @@
-"""Executor.act applies a Strategy exactly as DESIGN.md says: skill, bias, mask, epsilon."""
+"""Executor.act applies a Strategy exactly as its docstring says: skill, bias, mask, epsilon."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from hybrid_agent.executor import Executor, QNetwork
+from hybrid_agent.executor.executor import BIAS_FLOOR
 from hybrid_agent.planner.schemas import Strategy
 
 NAMES = ["NOOP", "FIRE", "UP", "DOWN", "LEFT"]
@@ -102,7 +103,8 @@ def test_bias_moves_the_argmax_exactly_as_the_formula_says(beta: float) -> None:
                 strategy = Strategy(action_bias={NAMES[target]: float(b)})
                 vector = np.zeros(len(NAMES), dtype=np.float32)
                 vector[target] = b
-                expected = int(np.argmax(q + beta * vector * np.std(q)))
+                spread = np.float64(q.max()) - q.min() + BIAS_FLOOR * (1 + abs(float(q.max())))
+                expected = int(np.argmax(q + beta * vector * spread))
                 result = executor.act(obs, strategy)
                 assert result.action == expected
                 np.testing.assert_array_equal(result.q_values, q)  # raw Q is reported
@@ -120,9 +122,25 @@ def test_bias_and_mask_combine() -> None:
         action_bias={NAMES[worst]: 1.0},
         allowed_actions=[n for i, n in enumerate(NAMES) if i != worst],
     )
-    scores = q + 1.0 * np.eye(len(NAMES), dtype=np.float32)[worst] * np.std(q)
+    spread = np.float64(q.max()) - q.min() + BIAS_FLOOR * (1 + abs(float(q.max())))
+    scores = q + 1.0 * np.eye(len(NAMES), dtype=np.float32)[worst] * spread
     scores[worst] = -np.inf
     assert executor.act(obs, strategy).action == int(np.argmax(scores))
+
+
+def test_a_bias_of_one_wins_over_unbiased_actions_at_any_q_scale() -> None:
+    for scale in (1e-4, 1.0, 1e4):
+        executor = make_executor()
+        with torch.no_grad():
+            executor.networks["default"].weight.mul_(scale)  # Q = obs @ W scales with W
+        for obs in observations(10):
+            q = executor.act(obs).q_values
+            worst = int(np.argmin(q))
+            strategy = Strategy(action_bias={NAMES[worst]: 1.0})
+            assert executor.act(obs, strategy).action == worst
+            weak = Strategy(action_bias={NAMES[worst]: 0.01})  # only a tie-breaker
+            if q.max() - q[worst] > 0.02 * (q.max() - q.min()):
+                assert executor.act(obs, weak).action == int(np.argmax(q))
 
 
 def test_strategy_epsilon_overrides_explore() -> None:

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from hybrid_agent.config import PlannerSettings
-from hybrid_agent.envs import action_names, describer_for, make_env, task_info
+from hybrid_agent.envs import task_info
 from hybrid_agent.executor.config import DQNConfig
 from hybrid_agent.planner import (
     EpisodeDigest,
@@ -17,18 +16,11 @@ from hybrid_agent.planner import (
     Planner,
     PlanningContext,
     RulesPlanner,
-    Strategy,
     TaskInfo,
     curriculum_problems,
     make_planner,
     reward_problems,
     strategy_problems,
-)
-from hybrid_agent.planner.rules import (
-    LAUNCH_HORIZON,
-    LIFE_LOST_PENALTY,
-    PINBALL_LOW_Y,
-    PINBALL_REST,
 )
 
 PINBALL = "ALE/VideoPinball-v5"
@@ -62,121 +54,6 @@ def test_make_planner_picks_the_kind_from_settings_or_the_override(tmp_path) -> 
 def test_make_planner_rejects_an_unknown_kind_by_name() -> None:
     with pytest.raises(ValueError, match="'oracle'"):
         make_planner(PlannerSettings(), kind="oracle")
-
-
-# --------------------------------------------------------------------------- Video Pinball
-
-
-@pytest.mark.parametrize("event", ["episode_start", "life_lost"])
-def test_pinball_launches_after_a_start_or_a_lost_life(planner: RulesPlanner, event: str) -> None:
-    planned = planner.strategy(pinball_ctx(event, ball_x=80, ball_y=60))
-    s = planned.value
-    assert s.allowed_actions == ["DOWN", "FIRE"]
-    assert s.epsilon == 0.5 and s.horizon == LAUNCH_HORIZON
-    assert planned.call.backend == "rules" and planned.call.attempts == 0
-    assert planned.call.capability == "strategy" and planned.call.outcome == "ok"
-
-
-def test_pinball_launches_when_the_ball_rests_on_the_plunger(planner: RulesPlanner) -> None:
-    x, y = PINBALL_REST
-    assert planner.strategy(pinball_ctx(ball_x=x, ball_y=y)).value.allowed_actions == [
-        "DOWN",
-        "FIRE",
-    ]
-
-
-@pytest.mark.parametrize(("ball_x", "side"), [(40.0, "LEFT"), (120.0, "RIGHT")])
-def test_pinball_low_ball_biases_both_flippers_and_the_near_one(
-    planner: RulesPlanner, ball_x: float, side: str
-) -> None:
-    s = planner.strategy(pinball_ctx(ball_x=ball_x, ball_y=178.0)).value
-    assert s.action_bias == {"UP": 0.5, side: 0.5}
-    assert s.allowed_actions is None and s.epsilon is None
-    assert s.horizon < LAUNCH_HORIZON  # the ball moves fast: ask again soon
-
-
-def test_pinball_high_ball_gets_no_bias(planner: RulesPlanner) -> None:
-    s = planner.strategy(pinball_ctx(ball_x=80.0, ball_y=PINBALL_LOW_Y - 1)).value
-    assert s == Strategy(horizon=s.horizon, rationale=s.rationale)  # every knob at its default
-
-
-def test_pinball_rules_skip_actions_the_env_lacks(planner: RulesPlanner) -> None:
-    ctx = PlanningContext(
-        env_id=PINBALL,
-        event="life_lost",
-        features={"ball_x": 40, "ball_y": 178},
-        action_names=["NOOP", "FIRE"],
-    )
-    s = planner.strategy(ctx).value
-    assert s.allowed_actions is None and s.action_bias == {}
-    assert strategy_problems(s, ctx) == []
-
-
-def test_pinball_launch_rule_launches_the_real_ball() -> None:
-    """DOWN then FIRE launches (FIRE alone doesn't): the rule's facts hold in the real game."""
-    env = make_env(PINBALL, seed=0)
-    describer = describer_for(PINBALL)
-    names = action_names(env)
-
-    def steps_to_launch(choose) -> int | None:
-        obs, _ = env.reset(seed=0)
-        assert (describer.features(env, obs)["ball_x"], describer.features(env, obs)["ball_y"]) == (
-            PINBALL_REST
-        )
-        for t in range(LAUNCH_HORIZON):
-            obs, *_ = env.step(names.index(choose(t)))
-            f = describer.features(env, obs)
-            if (f["ball_x"], f["ball_y"]) != PINBALL_REST:
-                return t
-        return None
-
-    strategy = RulesPlanner().strategy(pinball_ctx("episode_start")).value
-    rng = np.random.default_rng(0)
-    allowed = strategy.allowed_actions or []
-    eps = strategy.epsilon or 0.0
-
-    def executor(_t: int) -> str:
-        # Worst-case greedy choice (FIRE, which alone never launches) plus the strategy's epsilon.
-        return str(rng.choice(allowed)) if rng.random() < eps else "FIRE"
-
-    assert steps_to_launch(lambda _t: "FIRE") is None
-    assert steps_to_launch(executor) is not None
-    env.close()
-
-
-def test_pinball_ball_y_grows_towards_the_drain() -> None:
-    """Just before a life is lost the ball is low, i.e. ball_y is high (screen coordinates)."""
-    env = make_env(PINBALL, seed=1)
-    describer = describer_for(PINBALL)
-    obs, _ = env.reset(seed=1)
-    rng = np.random.default_rng(1)
-    ys: list[float] = []
-    for _ in range(5000):
-        obs, _, terminated, truncated, info = env.step(int(rng.integers(len(action_names(env)))))
-        if info["life_lost"]:
-            break
-        ys.append(describer.features(env, obs)["ball_y"])
-        assert not (terminated or truncated)
-    else:
-        pytest.fail("no life lost in 5000 random steps")
-    assert max(ys[-5:]) >= PINBALL_LOW_Y
-    assert min(ys) < 100  # and it was high (small y) at some point
-    env.close()
-
-
-def test_pinball_reward_and_curriculum(planner: RulesPlanner) -> None:
-    task = task_info(PINBALL).model_copy(update={"total_steps": 1_000_000})
-    spec = planner.reward_shaping(task).value
-    assert [(t.signal, t.weight) for t in spec.terms] == [("life_lost", LIFE_LOST_PENALTY)]
-    assert spec.clip is None  # the seed study doesn't clip rewards
-    cur = planner.curriculum(task).value
-    assert [s.env_overrides for s in cur.stages] == [
-        {"repeat_action_probability": 0.0},
-        {"repeat_action_probability": 0.25},
-    ]
-    assert all(s.reward == spec for s in cur.stages)
-    assert sum(s.budget_steps for s in cur.stages) == 1_000_000
-    assert curriculum_problems(cur, task) == []
 
 
 def test_other_atari_presses_fire_only_on_a_new_ball(planner: RulesPlanner) -> None:

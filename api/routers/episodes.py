@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import secrets
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Query, Response
@@ -23,6 +23,7 @@ from api.schemas import (
     StrategyTimeline,
 )
 from api.validation import check_env_id, check_video_support
+from hybrid_agent.agent import NO_PLANNER
 from hybrid_agent.config import PlannerKind
 from hybrid_agent.store import EpisodeRepository, EpisodeRow, is_id
 from hybrid_agent.video import MEDIA_TYPES
@@ -76,9 +77,10 @@ def create_episode(
         owner=runner.owner,
         env_id=body.env_id,
         model=resolved.name,
-        planner=planner.kind,
-        planner_mode=planner.mode,
-        every_n=planner.every_n or runner.settings.planner.every_n,
+        planner=planner.kind if planner is not None else NO_PLANNER,
+        planner_mode=planner.mode if planner is not None else NO_PLANNER,
+        every_n=(planner.every_n if planner is not None else None)
+        or runner.settings.planner.every_n,
         seed=seed,
         max_steps=body.max_steps,
         record_video=body.record_video,
@@ -96,7 +98,7 @@ def list_episodes(
     episodes: EpisodesDep,
     env_id: str | None = None,
     model: str | None = None,
-    planner: PlannerKind | None = None,
+    planner: PlannerKind | Literal["none"] | None = None,
     status: EpisodeStatus | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0)] = 0,

@@ -187,9 +187,16 @@ def act(session_id: str, raw_body: bytes, state: Any) -> Response:
     )
     start = time.perf_counter()
     with session.lock:
-        decision = session.act(
-            obs, reward=body.reward, lives=body.lives, episode_start=body.episode_start
-        )
+        try:
+            decision = session.act(
+                obs,
+                reward=body.reward,
+                lives=body.lives,
+                episode_start=body.episode_start,
+                features=body.features,
+            )
+        except ValueError as e:
+            raise ProblemError(422, str(e), kind="invalid-features") from None
     metrics.act_latency.labels(model.name or "untrained").observe(time.perf_counter() - start)
     return Response(_decision(session, decision).model_dump_json(), media_type=JSON)
 

@@ -109,6 +109,22 @@ def _ev(
     )
 
 
+TILT_FEATURE = "tilted"  # a describer feature that is 1 while the table is tilted (pinball)
+
+
+def tilted_share(record: EpisodeRecord, start: int = 0, end: int | None = None) -> float | None:
+    """Share of steps ``[start, end)`` with the table tilted; None without a tilt feature."""
+    values = record.features.get(TILT_FEATURE)
+    if values is None or len(values) == 0:
+        return None
+    window = values[start:end]
+    return float(np.mean(window >= 0.5)) if len(window) else None
+
+
+def _tilt_text(share: float | None) -> str:
+    return "" if share is None else f"; the table was tilted on {share:.0%} of them"
+
+
 # --------------------------------------------------------------------------- detectors
 
 
@@ -131,15 +147,17 @@ def detect_action_collapse(
     if not collapsed and not (unused and long_enough):
         return []
     severity: Severity = "critical" if p[top] >= th.collapse_critical_share else "warning"
+    tilt = tilted_share(record)
     if collapsed:
         summary = (
             f"Actions collapsed: entropy is {ratio:.0%} of the maximum; "
-            f"{names[top]} takes {p[top]:.0%} of {steps} steps."
+            f"{names[top]} takes {p[top]:.0%} of {steps} steps{_tilt_text(tilt)}."
         )
     else:
         severity = "info"
         summary = f"{len(unused)} of {n} actions never used in {steps} steps: {', '.join(unused)}."
     note = f"top action {names[top]}" + (f"; never used: {', '.join(unused)}" if unused else "")
+    extra = {"tilted_share": tilt} if tilt is not None else {}
     ev = _ev(
         episode_id,
         0,
@@ -148,6 +166,7 @@ def detect_action_collapse(
         entropy_ratio=ratio,
         top_action_share=float(p[top]),
         unused_actions=len(unused),
+        **extra,
     )
     return [Finding(kind="action_collapse", severity=severity, summary=summary, evidence=[ev])]
 
@@ -200,11 +219,26 @@ def detect_reward_drought(
     if length < th.drought_min_steps or fraction < th.drought_fraction:
         return []
     severity: Severity = "critical" if length == steps else "warning"
+    names = action_labels(record)
+    counts = np.bincount(record.steps["actions"][start:end].astype(np.int64), minlength=len(names))
+    top = int(counts.argmax())
+    top_share = float(counts[top] / length)
+    tilt = tilted_share(record, start, end)
     summary = (
         f"No reward for {length} consecutive steps ({fraction:.0%} of the episode), "
-        f"steps {start}-{end - 1}."
+        f"steps {start}-{end - 1}; {names[top]} took {top_share:.0%} of them{_tilt_text(tilt)}."
     )
-    ev = _ev(episode_id, start, end - 1, "", drought_steps=length, drought_fraction=fraction)
+    extra = {"tilted_share": tilt} if tilt is not None else {}
+    ev = _ev(
+        episode_id,
+        start,
+        end - 1,
+        f"top action {names[top]}",
+        drought_steps=length,
+        drought_fraction=fraction,
+        top_action_share=top_share,
+        **extra,
+    )
     return [Finding(kind="reward_drought", severity=severity, summary=summary, evidence=[ev])]
 
 

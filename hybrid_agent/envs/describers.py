@@ -7,7 +7,7 @@ work beyond filling one dict. An instance keeps a small scratch buffer: use one 
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -21,6 +21,11 @@ class Describer(Protocol):
 
     @property
     def feature_names(self) -> list[str]: ...
+
+    @property
+    def feature_ranges(self) -> dict[str, tuple[float, float]]:
+        """(low, high) of the features whose range is known; planners are shown these."""
+        ...
 
     def features(self, env: gym.Env[Any, Any], obs: Any) -> dict[str, float]: ...
 
@@ -36,6 +41,10 @@ class AtariDescriber:
     def feature_names(self) -> list[str]:
         return ["lives", "frame"]
 
+    @property
+    def feature_ranges(self) -> dict[str, tuple[float, float]]:
+        return {"lives": (0.0, 255.0), "frame": (0.0, 108_000.0)}
+
     def features(self, env: gym.Env[Any, Any], obs: Any) -> dict[str, float]:
         ale = env.unwrapped.ale  # type: ignore[attr-defined]
         return {"lives": float(ale.lives()), "frame": float(ale.getEpisodeFrameNumber())}
@@ -46,14 +55,37 @@ def _bcd(ram: np.ndarray, index: int) -> int:
     return (byte >> 4) * 10 + (byte & 0x0F)
 
 
+# Video Pinball RAM bytes (AtariARI annotations and our own probes on ALE/VideoPinball-v5;
+# tests/test_describers.py checks each against played frames).
+VP_BALL_X, VP_BALL_Y = 67, 68
+VP_LEFT_FLIPPER, VP_RIGHT_FLIPPER = 98, 102  # left 0 down .. 48 up; right 128 down .. 176 up
+VP_FLIPPER_TRAVEL = 48
+# One nudge meter per direction (bytes 35-37: RIGHTFIRE, LEFTFIRE, UPFIRE): one more bit is set
+# per frame of that nudge (0, 1, 3, ..., 255) and the meter drains when it stops.
+VP_NUDGE_METERS = (35, 36, 37)
+VP_TILT = 43  # 0, or 255 once the nudge meter has stayed full: the table is tilted
+VP_REST = (149, 132)  # the ball waits on the plunger here, at the start and after each lost ball
+_MAX_VELOCITY_GAP = 16  # emulator frames; a longer gap (reset, skipped calls) reads as 0 velocity
+
+
 class VideoPinballDescriber:
     """Video Pinball from the 128-byte RAM (AtariARI annotations, checked empirically).
 
-    - ``ball_x``, ``ball_y``: bytes 67 and 68 (raw coordinates). The ball rests at
-      (149, 132) in the plunger lane until DOWN (pull the plunger) and then an action with
-      FIRE (release) launch it; FIRE alone does not.
-    - ``left_flipper_y``, ``right_flipper_y``: bytes 98 and 102 (raw values that rise while the
-      flipper is raised: left 0 down / 48 up, right 128 down / 176 up).
+    - ``ball_x``, ``ball_y``: bytes 67 and 68 (raw coordinates, y grows downwards). The ball
+      rests at (149, 132) on the plunger until DOWN (pull the plunger) and then an action
+      with FIRE (release) launch it; FIRE alone does not.
+    - ``ball_vx``, ``ball_vy``: change of ``ball_x``/``ball_y`` per agent step (4 frames),
+      from consecutive calls on the same env; 0 on the first call of an episode.
+    - ``ball_on_plunger``: 1 while the ball waits at the plunger's rest position, else 0.
+    - ``left_flipper_y``, ``right_flipper_y``: bytes 98 and 102 (rise while the flipper is
+      raised: left 0 down / 48 up, right 128 down / 176 up); ``left_flipper_up``,
+      ``right_flipper_up``: 1 when fully raised, else 0.
+    - ``nudge_meter``: 0..8, the most bits set in any of bytes 35-37, one meter per nudge
+      direction. Each frame of a nudge (FIRE together with a direction: RIGHTFIRE, LEFTFIRE,
+      UPFIRE) sets one more bit of its meter, which drains when the nudging stops; a meter
+      that stays full tilts the table.
+    - ``tilted``: 1 once byte 43 reads 255 (the TILT state): the flippers are dead and nothing
+      scores until the ball is lost. A tilt warning is ``nudge_meter >= 4``.
     - ``score``: the displayed score, packed BCD, two digits per byte: byte 48 holds the ones
       and tens, byte 50 the hundreds and thousands, byte 52 the ten- and hundred-thousands
       (the same bytes ALE reads for the reward; up to 999,999). Equals the episode's summed
@@ -61,26 +93,71 @@ class VideoPinballDescriber:
     - ``lives``, ``frame``: as for every Atari game.
     """
 
+    FEATURE_RANGES: ClassVar[dict[str, tuple[float, float]]] = {
+        "ball_x": (0.0, 255.0),
+        "ball_y": (0.0, 255.0),
+        "ball_vx": (-255.0, 255.0),
+        "ball_vy": (-255.0, 255.0),
+        "ball_on_plunger": (0.0, 1.0),
+        "left_flipper_y": (0.0, 48.0),
+        "right_flipper_y": (128.0, 176.0),
+        "left_flipper_up": (0.0, 1.0),
+        "right_flipper_up": (0.0, 1.0),
+        "nudge_meter": (0.0, 8.0),
+        "tilted": (0.0, 1.0),
+        "score": (0.0, 999_999.0),
+        "lives": (0.0, 5.0),
+        "frame": (0.0, 108_000.0),
+    }
+
     def __init__(self) -> None:
         self._ram = np.zeros(128, dtype=np.uint8)
+        self._last: tuple[int, int, int] | None = None  # frame, x, y of the previous call
+        self._velocity = (0.0, 0.0)
 
     @property
     def feature_names(self) -> list[str]:
-        return ["ball_x", "ball_y", "left_flipper_y", "right_flipper_y", "score", "lives", "frame"]
+        return list(self.FEATURE_RANGES)
+
+    @property
+    def feature_ranges(self) -> dict[str, tuple[float, float]]:
+        return dict(self.FEATURE_RANGES)
 
     def features(self, env: gym.Env[Any, Any], obs: Any) -> dict[str, float]:
         ale = env.unwrapped.ale  # type: ignore[attr-defined]
         ale.getRAM(self._ram)  # fills the buffer in place: no allocation per step
         ram = self._ram
+        frame = int(ale.getEpisodeFrameNumber())
+        x, y = int(ram[VP_BALL_X]), int(ram[VP_BALL_Y])
+        self._velocity = self._track(frame, x, y)
+        left, right = int(ram[VP_LEFT_FLIPPER]), int(ram[VP_RIGHT_FLIPPER])
         return {
-            "ball_x": float(ram[67]),
-            "ball_y": float(ram[68]),
-            "left_flipper_y": float(ram[98]),
-            "right_flipper_y": float(ram[102]),
+            "ball_x": float(x),
+            "ball_y": float(y),
+            "ball_vx": self._velocity[0],
+            "ball_vy": self._velocity[1],
+            "ball_on_plunger": float((x, y) == VP_REST),
+            "left_flipper_y": float(left),
+            "right_flipper_y": float(right),
+            "left_flipper_up": float(left >= VP_FLIPPER_TRAVEL),
+            "right_flipper_up": float(right >= 128 + VP_FLIPPER_TRAVEL),
+            "nudge_meter": float(max(int(ram[i]).bit_count() for i in VP_NUDGE_METERS)),
+            "tilted": float(ram[VP_TILT] != 0),
             "score": float(_bcd(ram, 48) + 100 * _bcd(ram, 50) + 10_000 * _bcd(ram, 52)),
             "lives": float(ale.lives()),
-            "frame": float(ale.getEpisodeFrameNumber()),
+            "frame": float(frame),
         }
+
+    def _track(self, frame: int, x: int, y: int) -> tuple[float, float]:
+        last, self._last = self._last, (frame, x, y)
+        if last is None or frame == last[0]:
+            # First call, or asked twice about one frame: keep what the last step measured.
+            return self._velocity if last is not None else (0.0, 0.0)
+        gap = frame - last[0]
+        if gap < 0 or gap > _MAX_VELOCITY_GAP:  # a new episode, or calls were skipped
+            return (0.0, 0.0)
+        scale = 4.0 / gap  # per agent step of 4 frames
+        return (float(x - last[1]) * scale, float(y - last[2]) * scale)
 
 
 class ClassicControlDescriber:
@@ -92,6 +169,10 @@ class ClassicControlDescriber:
     @property
     def feature_names(self) -> list[str]:
         return list(self._names)
+
+    @property
+    def feature_ranges(self) -> dict[str, tuple[float, float]]:
+        return {}  # unbounded in Gymnasium's spaces (velocities); none worth promising
 
     def features(self, env: gym.Env[Any, Any], obs: Any) -> dict[str, float]:
         return dict(zip(self._names, np.asarray(obs).tolist(), strict=True))

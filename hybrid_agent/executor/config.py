@@ -60,6 +60,29 @@ class DQNConfig(BaseModel):
         0.99, gt=0.0, lt=1.0, description="RMSprop smoothing constant (ignored by Adam)."
     )
     loss: Literal["huber", "mse"] = Field("huber", description="Huber = smooth L1 (delta 1).")
+    reward_clip: float | None = Field(
+        None,
+        gt=0.0,
+        le=1e6,
+        description="Clip each step's training reward to [-c, c] (Nature DQN: 1); null = none. "
+        "Reported scores stay the raw game score.",
+    )
+    reward_scale: float = Field(
+        1.0, gt=0.0, le=1e6, description="Multiply each step's training reward (after clipping)."
+    )
+    value_rescale: bool = Field(
+        False,
+        description="Learn h(Q), h(x) = sign(x)(sqrt(|x|+1) - 1) + eps*x (Pohlen et al. 2018): "
+        "targets h(R + gamma^n h^-1(Q_target)); fits unclipped rewards of any scale.",
+    )
+    value_rescale_eps: float = Field(
+        1e-3, gt=0.0, le=1.0, description="The eps of the value rescaling h."
+    )
+    terminal_on_life_loss: bool = Field(
+        False,
+        description="A lost life ends the bootstrapped return in the replay (the env plays on): "
+        "losing a ball costs its whole future value, at the value's own scale.",
+    )
     max_grad_norm: float | None = Field(
         10.0, gt=0.0, le=1e6, description="Clip the global gradient norm; null = no clipping."
     )

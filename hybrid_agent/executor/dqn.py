@@ -49,6 +49,7 @@ from hybrid_agent.executor.metrics import MetricsLogger, ProgressLine
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.executor.replay import Replay, load_replay, make_replay
 from hybrid_agent.executor.strategist import Strategist
+from hybrid_agent.executor.value_transform import training_reward
 from hybrid_agent.planner.schemas import RewardSpec, Strategy
 
 _RECENT_EPISODES = 100  # window of the rollout/* means, as in SB3
@@ -197,10 +198,18 @@ class DQN:
             action = self.executor.select(obs, epsilon=epsilon, temperature=temperature)
         else:
             strategy = strategist.before_step(self.env, obs, int(episode[2]))
-            result = self.executor.act(obs, strategy, explore=epsilon, temperature=temperature)
+            features = strategist.step_features()
+            result = self.executor.act(
+                obs, strategy, explore=epsilon, temperature=temperature, features=features
+            )
             action = result.action
         next_obs, reward, terminated, truncated, info = self.env.step(action)
-        self.replay.add(obs, action, float(reward), next_obs, terminated, truncated)
+        cfg = self.config
+        stored = training_reward(float(reward), clip=cfg.reward_clip, scale=cfg.reward_scale)
+        # A lost life may end the bootstrap (the replay then opens a new episode at next_obs)
+        # while the env plays on; the episode counters below follow the real episode.
+        ends = terminated or (cfg.terminal_on_life_loss and bool(info.get("life_lost", False)))
+        self.replay.add(obs, action, stored, next_obs, ends, truncated and not ends)
         self.num_timesteps += 1
         if strategist is not None:
             strategist.after_step(float(reward), info, action)

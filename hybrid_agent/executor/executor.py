@@ -1,26 +1,35 @@
 """`Executor`: picks an action every step from named Q-networks ("skills"), under a `Strategy`.
 
-Acting only; learning lives in `DQN`. A strategy is applied exactly as DESIGN.md says:
+Acting only; learning lives in `DQN`. A strategy is applied as `Strategy`'s docstring says:
 
-    q' = q + beta * bias * std(q)        (bias[a] = strategy.action_bias[name of a], else 0;
-                                          std is the population std of this step's q)
-    q'[a] = -inf for a not in strategy.allowed_actions
-    epsilon-greedy with strategy.epsilon if given, else with `explore`; random actions are drawn
+    q' = q + beta * bias * spread,  spread = max(q) - min(q) + 1e-6 * (1 + |max(q)|)
+                                   (bias[a] = action_bias[name of a], else 0; float64)
+    q'[a] = -inf for a not in allowed_actions
+    epsilon-greedy with epsilon if given, else with `explore`; random actions are drawn
     uniformly from the allowed actions only.
+
+Scaling by the range (not the std) gives the bias a meaning a planner can reason about: +1
+makes an action at least tie the best one whatever the scale of Q. `bias`, `allowed_actions`
+and `epsilon` come from the first of the strategy's `rules` whose conditions hold on this
+step's `features` (each null rule field keeps the strategy's own), else from the strategy.
 
 A strategy that names an unknown skill or action raises `ValueError` (naming the field) the
 first time it is used: strategies reach the executor after `Strategy.problems()` has been
 checked by the agent loop or the API, so an unknown name here is a bug to surface, not to hide.
+A rule's feature missing from `features` makes its condition false (features are checked by
+name where a describer is known, as action names are).
 
-Each strategy is compiled once into index arrays (bias vector, mask, allowed indices) and
-cached by object identity, so the per-step cost is one forward pass and a few numpy ops on an
-`n_actions`-long vector. Not thread-safe: one executor per acting thread.
+Each strategy is compiled once into index arrays (bias vector, mask, allowed indices per rule
+and for the strategy itself) and cached by object identity, so the per-step cost is one
+forward pass, at most 32 float comparisons and a few numpy ops on an `n_actions`-long vector.
+Not thread-safe: one executor per acting thread.
 """
 
 from __future__ import annotations
 
+import operator
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,9 +38,20 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
-from hybrid_agent.planner.schemas import Strategy
+from hybrid_agent.planner.schemas import Strategy, StrategyRule
 
 _PLAN_CACHE_SIZE = 64
+# Relative floor on the Q range: a +1 bias then wins strictly even where Q-values tie, at any
+# scale of Q (computed in float64, where 1e-6 of the value is far above rounding).
+BIAS_FLOOR = 1e-6
+_COMPARE: dict[str, Callable[[float, float], bool]] = {
+    "<": operator.lt,
+    "<=": operator.le,
+    ">": operator.gt,
+    ">=": operator.ge,
+    "==": operator.eq,
+    "!=": operator.ne,
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -46,6 +66,29 @@ class ActResult:
 
 
 @dataclass(frozen=True, slots=True)
+class _Direction:
+    """Bias, mask and exploration of a strategy (or of one of its rules), as arrays."""
+
+    bias: np.ndarray | None  # beta * bias, float32, multiplied by the Q range each step
+    mask: np.ndarray | None  # 0 where allowed, -inf elsewhere, float32
+    allowed: np.ndarray  # allowed action indices, int64
+    epsilon: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class _Rule:
+    conditions: tuple[tuple[str, Callable[[float, float], bool], float], ...]
+    direction: _Direction
+
+    def holds(self, features: Mapping[str, float]) -> bool:
+        for name, compare, value in self.conditions:
+            x = features.get(name)
+            if x is None or not compare(x, value):  # NaN compares false too
+                return False
+        return True
+
+
+@dataclass(frozen=True, slots=True)
 class _Plan:
     """A strategy compiled against this executor's action names and skills."""
 
@@ -53,10 +96,15 @@ class _Plan:
     skill: str
     network: nn.Module
     obs_shape: tuple[int, ...] | None
-    bias: np.ndarray | None  # beta * bias, float32, multiplied by std(q) each step
-    mask: np.ndarray | None  # 0 where allowed, -inf elsewhere, float32
-    allowed: np.ndarray  # allowed action indices, int64
-    epsilon: float | None
+    base: _Direction
+    rules: tuple[_Rule, ...]
+
+    def direction(self, features: Mapping[str, float] | None) -> _Direction:
+        if features is not None:
+            for rule in self.rules:
+                if rule.holds(features):
+                    return rule.direction
+        return self.base
 
 
 class Executor:
@@ -131,6 +179,7 @@ class Executor:
         explore: float | None = None,
         *,
         temperature: float | None = None,
+        features: Mapping[str, float] | None = None,
     ) -> ActResult:
         """Pick an action for one observation.
 
@@ -140,16 +189,19 @@ class Executor:
             explore: Epsilon when the strategy sets none (None = 0, greedy).
             temperature: Boltzmann temperature: sample from softmax(q' / temperature) instead
                 of taking the argmax, when no epsilon applies (strategy.epsilon overrides it).
+            features: This step's describer features, for the strategy's rules (None = no
+                rule holds).
         """
         plan = self._plan(strategy)
         q = self._q_one(plan, obs)
-        epsilon = plan.epsilon if plan.epsilon is not None else _probability(explore)
+        direction = plan.direction(features)
+        epsilon = direction.epsilon if direction.epsilon is not None else _probability(explore)
         if epsilon > 0.0 and self._rng.random() < epsilon:
-            action = int(plan.allowed[self._rng.integers(plan.allowed.size)])
+            action = int(direction.allowed[self._rng.integers(direction.allowed.size)])
             return ActResult(action, q, plan.skill, epsilon, True)
-        scores = self._scores(q, plan)
+        scores = directed_scores(q, direction.bias, direction.mask)
         greedy = int(scores.argmax())
-        if temperature is None or plan.epsilon is not None:
+        if temperature is None or direction.epsilon is not None:
             return ActResult(greedy, q, plan.skill, epsilon, False)
         action = self._boltzmann(scores, temperature)
         return ActResult(action, q, plan.skill, epsilon, action != greedy)
@@ -168,24 +220,24 @@ class Executor:
         obs: npt.ArrayLike,
         strategy: Strategy | None = None,
         explore: float | None = None,
+        *,
+        features: Mapping[str, float] | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Actions (B,) int64 and raw Q-values (B, n_actions) for a batch of observations."""
+        """Actions (B,) int64 and raw Q-values (B, n_actions) for a batch of observations
+        (one strategy and one set of `features` for the whole batch)."""
         plan = self._plan(strategy)
+        direction = plan.direction(features)
         batch = _as_array(obs)
         if plan.obs_shape is not None and batch.shape[1:] != plan.obs_shape:
             raise ValueError(f"obs: expected shape (B, {plan.obs_shape}), got {batch.shape}")
         with torch.inference_mode():
             q = plan.network(torch.from_numpy(batch)).numpy()
-        scores = q
-        if plan.bias is not None:
-            scores = scores + plan.bias * q.std(axis=1, keepdims=True)
-        if plan.mask is not None:
-            scores = scores + plan.mask
-        actions = scores.argmax(axis=1)
-        epsilon = plan.epsilon if plan.epsilon is not None else _probability(explore)
+        actions = directed_scores(q, direction.bias, direction.mask).argmax(axis=1)
+        epsilon = direction.epsilon if direction.epsilon is not None else _probability(explore)
         if epsilon > 0.0:
             explored = self._rng.random(actions.size) < epsilon
-            randoms = plan.allowed[self._rng.integers(plan.allowed.size, size=actions.size)]
+            allowed = direction.allowed
+            randoms = allowed[self._rng.integers(allowed.size, size=actions.size)]
             actions = np.where(explored, randoms, actions)
         return actions.astype(np.int64, copy=False), q
 
@@ -202,14 +254,6 @@ class Executor:
             raise ValueError(f"obs: expected shape {plan.obs_shape}, got {array.shape}")
         with torch.inference_mode():
             return plan.network(torch.from_numpy(array).unsqueeze(0))[0].numpy()
-
-    def _scores(self, q: np.ndarray, plan: _Plan) -> np.ndarray:
-        scores = q
-        if plan.bias is not None:
-            scores = scores + plan.bias * q.std()
-        if plan.mask is not None:
-            scores = scores + plan.mask
-        return scores
 
     def _boltzmann(self, scores: np.ndarray, temperature: float) -> int:
         if not temperature > 0.0:
@@ -235,28 +279,53 @@ class Executor:
             raise ValueError(f"strategy.skill: unknown skill {skill!r}; known: {self.skills}")
         network = self._networks[skill]
         shape = getattr(network, "obs_shape", None)
-        bias = mask = None
-        allowed = self._all
-        if strategy is not None and strategy.action_bias:
-            bias = np.zeros(self.n_actions, dtype=np.float32)
-            for name, value in strategy.action_bias.items():
-                bias[self._action("strategy.action_bias", name)] = self.beta * value
-        if strategy is not None and strategy.allowed_actions is not None:
-            names = strategy.allowed_actions
-            indices = {self._action("strategy.allowed_actions", name) for name in names}
-            allowed = np.array(sorted(indices), dtype=np.int64)
-            mask = np.full(self.n_actions, -np.inf, dtype=np.float32)
-            mask[allowed] = 0.0
+        if strategy is None:
+            base = _Direction(None, None, self._all, None)
+            rules: tuple[_Rule, ...] = ()
+        else:
+            base = self._direction(
+                "strategy", strategy.action_bias, strategy.allowed_actions, strategy.epsilon
+            )
+            rules = tuple(self._rule(i, rule, strategy) for i, rule in enumerate(strategy.rules))
         return _Plan(
             strategy=strategy,
             skill=skill,
             network=network,
             obs_shape=tuple(shape) if shape is not None else None,
-            bias=bias,
-            mask=mask,
-            allowed=allowed,
-            epsilon=strategy.epsilon if strategy is not None else None,
+            base=base,
+            rules=rules,
         )
+
+    def _rule(self, index: int, rule: StrategyRule, strategy: Strategy) -> _Rule:
+        direction = self._direction(
+            f"strategy.rules[{index}]",
+            rule.action_bias if rule.action_bias is not None else strategy.action_bias,
+            rule.allowed_actions if rule.allowed_actions is not None else strategy.allowed_actions,
+            rule.epsilon if rule.epsilon is not None else strategy.epsilon,
+        )
+        conditions = tuple((c.feature, _COMPARE[c.op], c.value) for c in rule.when)
+        return _Rule(conditions, direction)
+
+    def _direction(
+        self,
+        where: str,
+        action_bias: Mapping[str, float],
+        allowed_actions: Sequence[str] | None,
+        epsilon: float | None,
+    ) -> _Direction:
+        bias = mask = None
+        allowed = self._all
+        if action_bias:
+            bias = np.zeros(self.n_actions, dtype=np.float32)
+            for name, value in action_bias.items():
+                bias[self._action(f"{where}.action_bias", name)] = self.beta * value
+        if allowed_actions is not None:
+            field = f"{where}.allowed_actions"
+            indices = {self._action(field, name) for name in allowed_actions}
+            allowed = np.array(sorted(indices), dtype=np.int64)
+            mask = np.full(self.n_actions, -np.inf, dtype=np.float32)
+            mask[allowed] = 0.0
+        return _Direction(bias, mask, allowed, epsilon)
 
     def _action(self, field: str, name: str) -> int:
         try:
@@ -265,6 +334,20 @@ class Executor:
             raise ValueError(
                 f"{field}: unknown action {name!r}; actions: {self.action_names}"
             ) from None
+
+
+def directed_scores(q: np.ndarray, bias: np.ndarray | None, mask: np.ndarray | None) -> np.ndarray:
+    """`q + bias * spread`, `spread = max q - min q + BIAS_FLOOR * (1 + |max q|)`, then the
+    mask (-inf where not allowed); float64 when biased. `q` is (n_actions,) or (B, n_actions);
+    the range is taken per row."""
+    scores = q
+    if bias is not None:
+        top = q.max(axis=-1, keepdims=True).astype(np.float64)
+        spread = top - q.min(axis=-1, keepdims=True) + BIAS_FLOOR * (1.0 + np.abs(top))
+        scores = q.astype(np.float64) + bias * spread
+    if mask is not None:
+        scores = scores + mask
+    return scores
 
 
 def _probability(explore: float | None) -> float:

@@ -11,6 +11,7 @@ from torch import nn
 
 from hybrid_agent.executor.config import DQNConfig
 from hybrid_agent.executor.replay import ReplaySample
+from hybrid_agent.executor.value_transform import h, h_inv
 
 
 @dataclass(slots=True)
@@ -99,9 +100,10 @@ class Learner:
                 next_q_target = self.target(next_obs)
                 chooser = self.online(next_obs) if self.config.double_dqn else next_q_target
                 next_actions = chooser.argmax(dim=1, keepdim=True)
-                targets = returns + discounts * next_q_target.gather(1, next_actions).squeeze(1)
+                next_q = next_q_target.gather(1, next_actions).squeeze(1)
             q = self.online(obs).gather(1, actions).squeeze(1)
-        loss = self.loss_fn(q, targets)
+        targets = self.targets(returns, discounts, next_q.float())
+        loss = self.loss_fn(q.float(), targets)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grads = [p.grad for p in self.params if p.grad is not None]
@@ -111,6 +113,17 @@ class Learner:
         self.optimizer.step()
         self.n_updates += 1
         return loss.item(), q.detach().mean().item(), grad_norm.item()
+
+    @torch.no_grad()
+    def targets(
+        self, returns: torch.Tensor, discounts: torch.Tensor, next_q: torch.Tensor
+    ) -> torch.Tensor:
+        """n-step targets `R + gamma^n Q'`, or `h(R + gamma^n h^-1(Q'))` with value rescaling
+        (the network's outputs then live in h-space; `discounts` is 0 after a termination)."""
+        if not self.config.value_rescale:
+            return returns + discounts * next_q
+        eps = self.config.value_rescale_eps
+        return h(returns + discounts * h_inv(next_q, eps), eps)
 
     @torch.no_grad()
     def update_target(self) -> None:

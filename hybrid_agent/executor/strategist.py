@@ -34,5 +34,9 @@ class Strategist(Protocol):
     def before_step(self, env: gym.Env[Any, Any], obs: np.ndarray, step: int) -> Strategy | None:
         """The strategy for the action at `step` of the episode (0-based); None = none."""
 
+    def step_features(self) -> Mapping[str, float] | None:
+        """The describer features of the step `before_step` last answered, for the rules of
+        its strategy (None = not measured: no rule holds)."""
+
     def after_step(self, reward: float, info: Mapping[str, Any], action: int) -> None:
         """`action` was taken; `reward` is the training (shaped) reward, `info` the env's."""

@@ -20,7 +20,7 @@ from hybrid_agent.planner.schemas import (
 
 
 def strategy_problems(strategy: Strategy, ctx: PlanningContext) -> list[str]:
-    return strategy.problems(ctx.action_names, ctx.skills)
+    return strategy.problems(ctx.action_names, ctx.skills, list(ctx.features) or None)
 
 
 def reward_problems(spec: RewardSpec, task: TaskInfo) -> list[str]:
@@ -57,7 +57,8 @@ def analysis_problems(analysis: Analysis, digest: EpisodeDigest) -> list[str]:
             )
         if s.strategy is not None:
             out += _prefixed(
-                f"{where}.strategy", s.strategy.problems(digest.action_names, digest.skills)
+                f"{where}.strategy",
+                s.strategy.problems(digest.action_names, digest.skills, features or None),
             )
         for j, stage in enumerate(s.curriculum.stages if s.curriculum else []):
             if stage.reward is not None:

@@ -15,6 +15,11 @@ Video Pinball facts used below were measured with ``ale.getRAM()`` on ``ALE/Vide
 - ``ball_y`` grows downwards (screen coordinates, 27..194); the ball meets the flippers around
   y = 175..185 and drains past ~190, so "low" is ``ball_y >= 160``. The playfield's middle is at
   ``ball_x`` ~ 80.
+- FIRE together with a direction (``UPFIRE``, ``RIGHTFIRE``, ``LEFTFIRE``) nudges the table:
+  every frame of it fills the nudge meter (RAM byte 36, the describer's ``nudge_meter``), and a
+  meter held full tilts the table (byte 43, ``tilted``): the flippers die and nothing scores
+  until the ball drains. Held, any of the three scores 0 (measured: 9 of 9 games), so the
+  strategy never allows them, and the reward shaping charges for each one.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from hybrid_agent.planner.protocol import Capability, Planned, PlannerCall, Stop
 from hybrid_agent.planner.schemas import (
     AdvanceRule,
     Analysis,
+    Condition,
     Curriculum,
     CurriculumStage,
     EpisodeDigest,
@@ -32,6 +38,7 @@ from hybrid_agent.planner.schemas import (
     RewardSpec,
     RewardTerm,
     Strategy,
+    StrategyRule,
     Suggestion,
     TaskInfo,
 )
@@ -41,8 +48,17 @@ PINBALL_REST = (149.0, 132.0)  # ball position while it waits on the plunger
 PINBALL_LOW_Y = 160.0
 PINBALL_MID_X = 80.0
 LAUNCH_HORIZON = 16
-FLIPPER_HORIZON = 8
 DEFAULT_HORIZON = 100
+PINBALL_NUDGES = ("UPFIRE", "RIGHTFIRE", "LEFTFIRE")
+NUDGE_PENALTY = -50.0  # per nudge step, in game points; a bumper hit scores 100
+# Flip when the ball is this low on its side of the table (the bare rule of the issue that
+# asked for rules; thresholds chosen by benchmarks/videopinball_arms' rule sweep).
+PINBALL_FLIP_Y = 160.0
+PINBALL_FLIP_NEEDS_FALLING = False
+# A flipper already held up cannot flip: once the ball falls below this, drop the flippers
+# (NOOP) so the flip rules below meet it with a real stroke.
+PINBALL_READY_Y = 120.0
+PINBALL_RULE_FEATURES = ("ball_x", "ball_y", "ball_vy", "ball_on_plunger")
 
 # MountainCar: phi = weight * position. The goal is on the right, so a rising potential towards
 # it gives a dense signal; being potential-based (Ng et al. 1999) it leaves the optimal policy
@@ -131,27 +147,70 @@ def rules_strategy(ctx: PlanningContext) -> Strategy:
 
 
 def _pinball_strategy(ctx: PlanningContext) -> Strategy:
-    f = ctx.features
-    at_rest = (f.get("ball_x"), f.get("ball_y")) == PINBALL_REST
-    if (ctx.event != "periodic" or at_rest) and _known(["DOWN", "FIRE"], ctx.action_names):
+    """Launch, then flip on the ball's side when it comes low; never nudge.
+
+    One strategy for every event: its rules act at step rate on the describer's features, so
+    asking again every N steps only renews it. Without the features the rules need (a client
+    that sends none) the rules never hold and only the no-nudge mask applies.
+    """
+    names = ctx.action_names
+    safe = [a for a in names if a not in PINBALL_NUDGES]
+    rules: list[StrategyRule] = []
+    has_features = not ctx.features or _known(PINBALL_RULE_FEATURES, ctx.features)
+    if has_features and _known(["DOWN", "FIRE"], names):
         # The plunger needs DOWN then FIRE; random picks between the two launch within a few
         # steps whatever the executor's Q-values prefer.
-        return Strategy(
-            allowed_actions=["DOWN", "FIRE"],
-            epsilon=0.5,
-            horizon=LAUNCH_HORIZON,
-            rationale="Ball on the plunger: pull (DOWN) and release (FIRE) to launch.",
-        )
-    ball_y, ball_x = f.get("ball_y"), f.get("ball_x")
-    if ball_y is not None and ball_x is not None and ball_y >= PINBALL_LOW_Y:
-        side = "LEFT" if ball_x < PINBALL_MID_X else "RIGHT"
-        if _known(["UP", side], ctx.action_names):
-            return Strategy(
-                action_bias={"UP": 0.5, side: 0.5},
-                horizon=FLIPPER_HORIZON,
-                rationale=f"Ball low on the {side.lower()}: favour the flippers.",
+        rules.append(
+            StrategyRule(
+                when=[Condition(feature="ball_on_plunger", op="==", value=1.0)],
+                allowed_actions=["DOWN", "FIRE"],
+                epsilon=0.5,
+                rationale="Ball on the plunger: pull (DOWN) and release (FIRE).",
             )
-    return Strategy(horizon=DEFAULT_HORIZON, rationale="Ball in play and high: no bias.")
+        )
+    for side, op in (("LEFT", "<"), ("RIGHT", ">=")):
+        if not (has_features and side in names):
+            continue
+        when = [
+            Condition(feature="ball_y", op=">=", value=PINBALL_FLIP_Y),
+            Condition(feature="ball_x", op=op, value=PINBALL_MID_X),
+        ]
+        if PINBALL_FLIP_NEEDS_FALLING:
+            when.append(Condition(feature="ball_vy", op=">", value=0.0))
+        rules.append(
+            StrategyRule(
+                when=when,
+                action_bias={side: 1.0},
+                rationale=f"Ball low on the {side.lower()}: raise the {side.lower()} flipper.",
+            )
+        )
+    if has_features and "NOOP" in names:
+        rules.append(
+            StrategyRule(
+                when=[
+                    Condition(feature="ball_y", op=">=", value=PINBALL_READY_Y),
+                    Condition(feature="ball_vy", op=">", value=0.0),
+                ],
+                action_bias={"NOOP": 1.0},
+                rationale="Ball falling towards the flippers: lower them, ready to strike.",
+            )
+        )
+    return Strategy(
+        allowed_actions=safe if len(safe) < len(names) else None,
+        rules=rules,
+        horizon=DEFAULT_HORIZON,
+        rationale="Launch from the plunger, flip on the ball's side when it is low; "
+        "never nudge (held nudges tilt the table).",
+    )
+
+
+def pinball_nudge_penalty(action_names: Iterable[str]) -> list[RewardTerm]:
+    """A training-signal charge on each nudge action the env has (see the module notes)."""
+    return [
+        RewardTerm(signal="action", action=a, weight=NUDGE_PENALTY)
+        for a in PINBALL_NUDGES
+        if a in set(action_names)
+    ]
 
 
 # --------------------------------------------------------------------------- reward shaping
@@ -159,6 +218,14 @@ def _pinball_strategy(ctx: PlanningContext) -> Strategy:
 
 def rules_reward_spec(task: TaskInfo) -> RewardSpec:
     game = game_of(task.env_id)
+    if game == "VideoPinball":
+        # Measured: the -100 life penalty makes a tilted table (which seldom drains) look
+        # good; the learner ends the return at a lost life instead (terminal_on_life_loss).
+        return RewardSpec(
+            terms=pinball_nudge_penalty(task.action_names),
+            rationale="Charge 50 points per nudge step: held nudges tilt the table, which "
+            "then scores nothing.",
+        )
     if task.family == "atari" and task.has_lives:
         return RewardSpec(
             terms=[RewardTerm(signal="life_lost", weight=LIFE_LOST_PENALTY)],
@@ -270,7 +337,7 @@ def rules_analysis(digest: EpisodeDigest) -> Analysis:
     suggestions: list[Suggestion] = []
     for kind in dict.fromkeys(f.kind for f in digest.findings):  # first occurrence order
         s = _suggestion(kind, digest)
-        if s is not None and len(suggestions) < 10:
+        if s is not None and s not in suggestions and len(suggestions) < 10:
             suggestions.append(s)
     return Analysis(
         findings=list(digest.findings),
@@ -279,7 +346,35 @@ def rules_analysis(digest: EpisodeDigest) -> Analysis:
     )
 
 
+def _nudge_suggestion(digest: EpisodeDigest) -> Suggestion | None:
+    """Video Pinball whose dominant action is a nudge, or whose table sat tilted: charge for
+    nudges (the reward spec a curriculum stage can apply between stages)."""
+    if game_of(digest.env_id) != "VideoPinball":
+        return None
+    histogram = digest.action_histogram
+    top = max(histogram, key=lambda a: histogram[a]) if histogram else None
+    tilt = digest.features.get("tilted")
+    if top not in PINBALL_NUDGES and (tilt is None or tilt.mean < 0.05):
+        return None
+    terms = pinball_nudge_penalty(digest.action_names)
+    if not terms:
+        return None
+    shown = f"{tilt.mean:.0%}" if tilt is not None else "an unknown share"
+    return Suggestion(
+        target="reward_spec",
+        reward_spec=RewardSpec(
+            terms=terms, rationale="Charge 50 points per nudge step: held nudges tilt the table."
+        ),
+        rationale=f"The agent leans on {top} and the table was tilted on {shown} of the steps: "
+        "a tilted table scores nothing, so charge for nudging.",
+    )
+
+
 def _suggestion(kind: str, digest: EpisodeDigest) -> Suggestion | None:
+    if kind in ("action_collapse", "reward_drought"):
+        nudge = _nudge_suggestion(digest)
+        if nudge is not None:
+            return nudge
     if kind == "action_collapse":
         return Suggestion(
             target="hyperparameters",

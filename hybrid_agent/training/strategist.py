@@ -40,6 +40,7 @@ class PlanningStrategist:
         self._rewards: list[float] = []  # this episode's raw rewards and actions
         self._actions: list[int] = []
         self._lives: int | None = None  # None for games without lives
+        self._features: dict[str, float] | None = None  # this step's, when rules need them
 
     @classmethod
     def for_dqn(
@@ -82,10 +83,13 @@ class PlanningStrategist:
         planning = self._planning
         assert planning is not None
         describer = self.agent.describer
+        self._features = None
 
         def context(event: PlanningEvent, at: int) -> PlanningContext:
-            # Features only when a request is due: the describer may read the emulator's RAM.
+            # Features only when a request is due or rules need them: the describer may read
+            # the emulator's RAM.
             features = describer.features(env, obs) if describer is not None else {}
+            self._features = features
             return self.agent.context(
                 event,
                 at,
@@ -96,7 +100,16 @@ class PlanningStrategist:
                 current=planning.current,
             )
 
-        return planning.before_step(step, context)
+        strategy = planning.before_step(step, context)
+        if strategy is not None and strategy.rules and describer is not None:
+            if self._features is None:
+                self._features = describer.features(env, obs)
+        else:
+            self._features = None
+        return strategy
+
+    def step_features(self) -> Mapping[str, float] | None:
+        return self._features
 
     def after_step(self, reward: float, info: Mapping[str, Any], action: int) -> None:
         # The planner sees the game's own reward, as in recorded episodes (DESIGN rule 5).

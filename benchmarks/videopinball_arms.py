@@ -1,0 +1,206 @@
+"""The hierarchy, measured: random vs planner alone vs executor alone vs both, on Video Pinball.
+
+    python -m benchmarks.videopinball_arms [--games 30] [--model DIR] [--arms a,b,...]
+        [--out benchmarks/results/videopinball_arms.json]
+
+Four arms, each playing ``--games`` full games of ``ALE/VideoPinball-v5`` through ``make_env``
+(frameskip 4, sticky actions 0.25, up to 30 no-ops; the random agent's protocol), game *i*
+reset with seed 1,000,000 + *i*, raw game score:
+
+- ``random``: uniformly random actions (``env.action_space.sample()``);
+- ``planner_only``: the rules planner's strategies over an *untrained* executor (the preset's
+  network at its seeded initialisation), epsilon 0.05;
+- ``executor``: the trained executor (``--model``) alone, epsilon 0.05;
+- ``hierarchical``: the same trained executor with the rules planner, epsilon 0.05.
+
+Agent arms run through ``HybridAgent.run_episode`` (the service's own loop, planner in ``sync``
+mode every ``--every-n`` steps, rules evaluated at every step on the describer's features).
+Prints a table of mean / median / std per arm and the Welch p-values between arms, then one
+JSON line. ``--out`` keeps every game's score; arms already in that file and not asked for
+again are kept, so arms can be measured in separate runs and compared in one table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from itertools import combinations
+from pathlib import Path
+from typing import Any
+
+from benchmarks.common import (
+    REPO_ROOT,
+    describe,
+    emit_json,
+    log,
+    machine_info,
+    play_episodes,
+    positive_int,
+    print_table,
+    set_threads,
+)
+from benchmarks.stats import welch
+
+ENV_ID = "ALE/VideoPinball-v5"
+SEED_BASE = 1_000_000
+ARMS = ("random", "planner_only", "executor", "hierarchical")
+DEFAULT_MODEL = REPO_ROOT / "hybrid_agent" / "assets" / "models" / "videopinball-dqn"
+DEFAULT_OUT = REPO_ROOT / "benchmarks" / "results" / "videopinball_arms.json"
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.videopinball_arms", description=__doc__.splitlines()[0]
+    )
+    p.add_argument("--games", type=positive_int, default=30)
+    p.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated, from {ARMS}")
+    p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="trained checkpoint dir")
+    p.add_argument("--epsilon", type=float, default=0.05, help="executor exploration")
+    p.add_argument("--every-n", type=positive_int, default=100, help="planner cadence")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="results JSON (merged)")
+    args = p.parse_args(argv)
+    args.arm_list = [a.strip() for a in args.arms.split(",") if a.strip()]
+    unknown = sorted(set(args.arm_list) - set(ARMS))
+    if unknown:
+        p.error(f"--arms: unknown arm(s) {unknown}; choose from {list(ARMS)}")
+    return args
+
+
+def _untrained_executor_dqn() -> Any:
+    from hybrid_agent.executor import DQN, get_preset
+
+    return DQN(config=get_preset("videopinball"), env_id=ENV_ID, seed=0)
+
+
+def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
+    """Scores, lengths and wall time of one arm's games."""
+    from hybrid_agent.agent import HybridAgent
+    from hybrid_agent.envs import describer_for, make_env
+    from hybrid_agent.executor import DQN
+    from hybrid_agent.planner import RulesPlanner
+
+    env = make_env(ENV_ID, seed=SEED_BASE)
+    start = time.perf_counter()
+    model: str | None = None
+    if arm == "random":
+        returns, lengths = play_episodes(
+            lambda _obs: int(env.action_space.sample()), env, args.games, SEED_BASE
+        )
+    else:
+        if arm == "planner_only":
+            dqn = _untrained_executor_dqn()
+        else:
+            dqn = DQN.load(args.model)
+            model = str(args.model)
+        agent = HybridAgent(
+            executor=dqn.executor,
+            planner=RulesPlanner() if arm in ("planner_only", "hierarchical") else None,
+            env_id=ENV_ID,
+            action_names=dqn.action_names,
+            describer=describer_for(ENV_ID),
+            every_n=args.every_n,
+            mode="sync",
+            explore=args.epsilon,
+        )
+        returns, lengths = [], []
+        for i in range(args.games):
+            record = agent.run_episode(env, seed=SEED_BASE + i)
+            returns.append(float(record.raw_return))
+            lengths.append(record.length)
+            log(f"{arm} game {i}: {returns[-1]:.0f} in {lengths[-1]} steps")
+        dqn.close()
+    env.close()
+    return {
+        "arm": arm,
+        "model": model,
+        "games": args.games,
+        "epsilon": None if arm == "random" else args.epsilon,
+        "every_n": args.every_n if arm in ("planner_only", "hierarchical") else None,
+        **{k: v for k, v in describe(returns).items() if k != "n"},
+        "mean_length": sum(lengths) / len(lengths),
+        "wall_s": round(time.perf_counter() - start, 1),
+        "returns": returns,
+        "lengths": lengths,
+    }
+
+
+def comparisons(arms: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Welch's test between every pair of measured arms, in ``ARMS`` order."""
+    present = [a for a in ARMS if a in arms and len(arms[a]["returns"]) >= 2]
+    out = []
+    for a, b in combinations(present, 2):
+        t, df, p = welch(arms[b]["returns"], arms[a]["returns"])
+        out.append(
+            {
+                "a": a,
+                "b": b,
+                "mean_b_minus_a": arms[b]["mean"] - arms[a]["mean"],
+                "t": t,
+                "df": df,
+                "p": p,
+            }
+        )
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    set_threads(args.threads)
+    previous: dict[str, Any] = {}
+    if args.out.is_file():
+        previous = json.loads(args.out.read_text()).get("arms", {})
+    arms = {k: v for k, v in previous.items() if k not in args.arm_list}
+    for arm in args.arm_list:
+        log(f"arm {arm}: {args.games} games")
+        arms[arm] = play_arm(arm, args)
+        arms[arm]["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    random_mean = arms["random"]["mean"] if "random" in arms else None
+    rows = [
+        [
+            a,
+            arms[a]["games"],
+            f"{arms[a]['mean']:,.0f}",
+            f"{arms[a]['median']:,.0f}",
+            f"{arms[a]['std']:,.0f}",
+            f"{arms[a]['mean'] / random_mean:.2f}" if random_mean else "-",
+            f"{arms[a]['mean_length']:,.0f}",
+        ]
+        for a in ARMS
+        if a in arms
+    ]
+    print_table(
+        f"{ENV_ID}: raw game score per arm",
+        ["arm", "games", "mean", "median", "std", "x random", "mean length"],
+        rows,
+    )
+    tests = comparisons(arms)
+    print_table(
+        "Welch's t-test (two-sided)",
+        ["a", "b", "mean b - a", "t", "p"],
+        [
+            [c["a"], c["b"], f"{c['mean_b_minus_a']:,.0f}", f"{c['t']:.2f}", f"{c['p']:.2g}"]
+            for c in tests
+        ],
+    )
+    result = {
+        "benchmark": "videopinball_arms",
+        "env_id": ENV_ID,
+        "seed_base": SEED_BASE,
+        "machine": machine_info(args.threads),
+        "arms": arms,
+        "welch": tests,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
+    emit_json(
+        {k: v for k, v in result.items() if k != "arms"}
+        | {"means": {a: arms[a]["mean"] for a in arms}}
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,192 @@
+"""The rules planner on Video Pinball: its rules fire on the real game states they name.
+
+States come from playing the real emulator (seeded, sticky actions off) and reading the
+describer's features from its RAM, as the agent loop does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from hybrid_agent.envs import action_names, describer_for, make_env, task_info
+from hybrid_agent.executor import Executor
+from hybrid_agent.planner import (
+    EpisodeDigest,
+    FeatureStats,
+    Finding,
+    PlanningContext,
+    RulesPlanner,
+    strategy_problems,
+)
+from hybrid_agent.planner.rules import (
+    NUDGE_PENALTY,
+    PINBALL_FLIP_Y,
+    PINBALL_MID_X,
+    PINBALL_NUDGES,
+    PINBALL_REST,
+)
+
+PINBALL = "ALE/VideoPinball-v5"
+NAMES = ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN", "UPFIRE", "RIGHTFIRE", "LEFTFIRE"]
+
+
+class TiedQ(nn.Module):
+    """Every action ties (an executor with no preference): the strategy alone decides."""
+
+    obs_shape = (4, 84, 84)
+    n_actions = len(NAMES)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(obs.shape[0], self.n_actions)
+
+
+class NudgeQ(TiedQ):
+    """An executor that loves LEFTFIRE, as the collapsed seed-config executor did."""
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        q = torch.zeros(obs.shape[0], self.n_actions)
+        q[:, NAMES.index("LEFTFIRE")] = 10.0
+        return q
+
+
+def strategy_for(features: dict[str, float], event: str = "periodic"):  # type: ignore[no-untyped-def]
+    ctx = PlanningContext(env_id=PINBALL, event=event, features=features, action_names=NAMES)  # type: ignore[arg-type]
+    strategy = RulesPlanner().strategy(ctx).value
+    assert strategy_problems(strategy, ctx) == []
+    return strategy
+
+
+def test_the_strategy_never_allows_a_nudge_and_names_only_real_features() -> None:
+    describer = describer_for(PINBALL)
+    features = dict.fromkeys(describer.feature_names, 0.0)
+    for event in ("episode_start", "periodic", "life_lost"):
+        s = strategy_for(features, event)
+        assert s.allowed_actions == [a for a in NAMES if a not in PINBALL_NUDGES]
+        assert s.rules  # launch + two flippers
+        assert s.problems(NAMES, [], describer.feature_names) == []
+        for rule in s.rules:
+            assert not set(rule.allowed_actions or []) & set(PINBALL_NUDGES)
+            assert not set(rule.action_bias or {}) & set(PINBALL_NUDGES)
+    # The LEFTFIRE-loving executor cannot tilt the table under this strategy.
+    executor = Executor(networks={"default": NudgeQ()}, action_names=NAMES)
+    obs = np.zeros((4, 84, 84), np.uint8)
+    high = {**features, "ball_x": 80.0, "ball_y": 60.0}
+    assert NAMES[executor.act(obs, strategy_for(high), features=high).action] != "LEFTFIRE"
+
+
+def test_without_the_features_it_needs_no_rule_is_sent() -> None:
+    s = strategy_for({"lives": 3.0, "frame": 0.0})  # an old describer: no ball position
+    assert s.rules == [] and s.allowed_actions is not None
+
+
+def _play(seed: int, wanted, limit: int = 6000):  # type: ignore[no-untyped-def]
+    """Play safe random actions until ``wanted(features)``; return (obs, features) or None."""
+    env = make_env(PINBALL, seed=seed, repeat_action_probability=0.0)
+    describer = describer_for(PINBALL)
+    names = action_names(env)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    f = describer.features(env, obs)
+    safe = [names.index(a) for a in ("NOOP", "UP", "RIGHT", "LEFT", "DOWN", "FIRE")]
+    try:
+        for _ in range(limit):
+            if wanted(f):
+                return obs, f
+            obs, _, terminated, truncated, _ = env.step(int(rng.choice(safe)))
+            f = describer.features(env, obs)
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    return None
+
+
+@pytest.mark.parametrize(
+    ("name", "wanted", "expected"),
+    [
+        (
+            "low-left",
+            lambda f: f["ball_y"] >= PINBALL_FLIP_Y + 5 and f["ball_x"] < PINBALL_MID_X - 10,
+            {"LEFT"},
+        ),
+        (
+            "low-right",
+            lambda f: f["ball_y"] >= PINBALL_FLIP_Y + 5 and f["ball_x"] > PINBALL_MID_X + 10,
+            {"RIGHT"},
+        ),
+        ("plunger", lambda f: f["ball_on_plunger"] == 1.0, {"DOWN", "FIRE"}),
+        (
+            "high",
+            lambda f: f["ball_y"] < 100 and f["ball_on_plunger"] == 0.0,
+            {"NOOP"},  # no rule: the (tied) executor's own first allowed action
+        ),
+    ],
+)
+def test_rules_fire_on_the_game_states_they_name(name: str, wanted, expected: set[str]) -> None:  # type: ignore[no-untyped-def]
+    found = _play(3, wanted)
+    assert found is not None, f"no {name} state in the played game"
+    obs, features = found
+    strategy = strategy_for(features)
+    executor = Executor(networks={"default": TiedQ()}, action_names=NAMES, seed=0)
+    chosen = {NAMES[executor.act(obs, strategy, features=features).action] for _ in range(50)}
+    assert chosen == expected, (name, features)
+
+
+def test_the_launch_rule_launches_the_real_ball() -> None:
+    env = make_env(PINBALL, seed=0)  # sticky actions as in v5
+    describer = describer_for(PINBALL)
+    executor = Executor(networks={"default": TiedQ()}, action_names=NAMES, seed=0)
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        f = describer.features(env, obs)
+        assert (f["ball_x"], f["ball_y"]) == PINBALL_REST and f["ball_on_plunger"] == 1.0
+        strategy = strategy_for(f, "episode_start")
+        for _ in range(40):
+            obs, *_ = env.step(executor.act(obs, strategy, features=f).action)
+            f = describer.features(env, obs)
+            if f["ball_on_plunger"] == 0.0:
+                break
+        assert f["ball_on_plunger"] == 0.0, f"seed {seed}: not launched in 40 steps"
+    env.close()
+
+
+def test_reward_shaping_charges_for_nudges() -> None:
+    task = task_info(PINBALL)
+    spec = RulesPlanner().reward_shaping(task).value
+    assert [(t.signal, t.action, t.weight) for t in spec.terms] == [
+        ("action", a, NUDGE_PENALTY) for a in PINBALL_NUDGES
+    ]
+    assert spec.problems(task.action_names, task.features) == []
+
+
+def _collapse_digest(top: str, tilted: float) -> EpisodeDigest:
+    histogram = dict.fromkeys(NAMES, 10)
+    histogram[top] = 5000
+    return EpisodeDigest(
+        env_id=PINBALL,
+        total_steps=5080,
+        raw_returns=[0.0],
+        lengths=[5080],
+        action_names=NAMES,
+        action_histogram=histogram,
+        features={"tilted": FeatureStats(mean=tilted, min=0.0, max=1.0 if tilted else 0.0)},
+        findings=[
+            Finding(kind="action_collapse", severity="critical", summary="LEFTFIRE 98%"),
+            Finding(kind="reward_drought", severity="critical", summary="no reward"),
+        ],
+    )
+
+
+def test_a_nudge_collapse_gets_the_nudge_charge_as_its_fix() -> None:
+    analysis = RulesPlanner().analyze(_collapse_digest("LEFTFIRE", 0.9)).value
+    fixes = [s for s in analysis.suggestions if s.target == "reward_spec"]
+    assert len(fixes) == 1  # both findings point at the same fix: suggested once
+    assert fixes[0].reward_spec is not None
+    assert {t.action for t in fixes[0].reward_spec.terms} == set(PINBALL_NUDGES)
+    assert "LEFTFIRE" in fixes[0].rationale and "90%" in fixes[0].rationale
+    # A collapse onto a harmless action on an untilted table keeps the generic advice.
+    other = RulesPlanner().analyze(_collapse_digest("NOOP", 0.0)).value
+    assert all(s.target != "reward_spec" for s in other.suggestions)
