@@ -18,6 +18,7 @@ from fastapi import FastAPI
 from fastapi.routing import APIRoute
 
 import hybrid_agent
+from api import console
 from api.auth import APIKeyMiddleware, document_api_keys
 from api.errors import install_error_handlers
 from api.executors import ExecutorCache
@@ -149,6 +150,7 @@ def create_app(
     for router in ROUTERS:
         app.include_router(router)
     app.include_router(system.router)
+    app.include_router(console.router)  # the web console at / (uses the /v1 API only)
     document_api_keys(app)
     # Added last = outermost: keys are checked and the size limit answers before anything
     # reads the body, and the latency histogram includes everything.
