@@ -2,7 +2,7 @@
 
 Built on the DevTools-pipe harness of ``test_report_browser`` (no websocket client needed), with
 several tabs, navigation by URL, waits on page state, real mouse clicks at an element's centre,
-network drops (``Network.emulateNetworkConditions``) and screenshots. :func:`require_chromium`
+network drops (:class:`DropProxy`) and screenshots. :func:`require_chromium`
 skips a test, naming the install command, when Debian's ``chromium`` is missing.
 """
 
@@ -12,6 +12,8 @@ import base64
 import io
 import json
 import shutil
+import socket
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -24,7 +26,8 @@ from PIL import Image
 from test_report_browser import Chromium
 
 INSTALL = "apt-get update && apt-get install -y chromium  (or: make chromium)"
-WAIT_S = 120.0  # generous: waits end as soon as the condition holds
+WAIT_S = 120.0
+LINGER_RESET = b"\x01\x00\x00\x00\x00\x00\x00\x00"  # struct linger {on, 0 s}  # generous: waits end as soon as the condition holds
 
 
 def require_chromium() -> None:
@@ -119,8 +122,12 @@ class ConsoleBrowser(Chromium):
 
     def wait_until(self, expression: str, timeout: float = WAIT_S) -> Any:
         deadline = time.monotonic() + timeout
+        guarded = f"(() => {{ try {{ return ({expression}); }} catch (e) {{ return null; }} }})()"
         while True:
-            value = self.evaluate_raw(expression)
+            try:
+                value = self.evaluate_raw(guarded)
+            except RuntimeError:  # the page was navigating: its context went away
+                value = None
             if value:
                 return value
             if time.monotonic() > deadline:
@@ -164,16 +171,8 @@ class ConsoleBrowser(Chromium):
         self.call("Input.dispatchKeyEvent", type="keyUp", key="Backspace", code="Backspace")
         self.call("Input.insertText", text=text)
 
-    def offline(self, on: bool) -> None:
-        self.call(
-            "Network.emulateNetworkConditions",
-            offline=on,
-            latency=0,
-            downloadThroughput=-1,
-            uploadThroughput=-1,
-        )
-
     def screenshot(self, path: Path | None = None, *, clip_selector: str | None = None) -> bytes:
+        self.call("Page.bringToFront")  # a tab in the background draws no frames
         params: dict[str, Any] = {"format": "png"}
         if clip_selector is not None:
             x, y, w, h = self.evaluate_raw(
@@ -201,3 +200,67 @@ class ConsoleBrowser(Chromium):
             return self.errors()
         finally:
             self.events = saved
+
+
+class DropProxy:
+    """A TCP proxy on 127.0.0.1 in front of the server; :meth:`drop` cuts every open connection
+    (what a network drop does to a streaming response), later connections go through again."""
+
+    def __init__(self, target: tuple[str, int]) -> None:
+        self.target = target
+        self.listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self.listener.getsockname()[1]
+        self.base_url = f"http://127.0.0.1:{self.port}"
+        self._lock = threading.Lock()
+        self._open: list[socket.socket] = []
+        self._closed = False
+        threading.Thread(target=self._accept, name="drop-proxy", daemon=True).start()
+
+    def _accept(self) -> None:
+        while not self._closed:
+            try:
+                client, _ = self.listener.accept()
+            except OSError:
+                return
+            upstream = socket.create_connection(self.target)
+            with self._lock:
+                self._open += [client, upstream]
+            for a, b in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pump(src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while chunk := src.recv(65536):
+                dst.sendall(chunk)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+    def drop(self) -> int:
+        """Reset every connection open now; returns how many there were."""
+        with self._lock:
+            sockets, self._open = self._open, []
+        for s in sockets:
+            # shutdown first: it wakes the pump threads blocked in recv (a bare close would not
+            # release the socket while they hold it), then close with a reset.
+            for step in (
+                lambda: s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, LINGER_RESET),
+                lambda: s.shutdown(socket.SHUT_RDWR),
+                s.close,
+            ):
+                try:
+                    step()
+                except OSError:
+                    pass
+        return len(sockets) // 2
+
+    def close(self) -> None:
+        self._closed = True
+        self.listener.close()
+        self.drop()

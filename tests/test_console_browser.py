@@ -19,7 +19,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from console_browser import ConsoleBrowser, nonblank, require_chromium
+from console_browser import ConsoleBrowser, DropProxy, nonblank, require_chromium
 from fastapi import FastAPI
 from PIL import Image
 from server_fixture import LiveServer, poll, run_server, server_settings_for, wait_episode
@@ -189,48 +189,59 @@ def test_job_page_follows_a_job_to_succeeded_across_a_network_drop(
     server: LiveServer, browser: ConsoleBrowser
 ) -> None:
     b = browser
-    b.goto("/jobs/new")
-    b.type_into("input[name=total_steps]", "3000")
-    b.type_into("input[name=eval_every]", "1000")
-    b.type_into("input[name=eval_episodes]", "1")
-    b.type_into("input[name=model_name]", "console-job")
-    b.type_into("textarea[name=config]", json.dumps({"learning_starts": 100, "buffer_size": 5000}))
-    b.click("#job-submit")
-    b.wait_until("location.pathname.startsWith('/jobs/') && document.body.dataset.id")
-    b.wait_ready()
-    job_id = b.evaluate_raw("document.body.dataset.id")
-    # A second tab opens the same page mid-job (once the job has reported progress).
-    b.wait_until(
-        "Array.from(document.querySelectorAll('#event-log li')).some(li => li.dataset.type === 'progress')"
-    )
-    b.new_tab("late")
-    with b.tab("late"):
-        b.goto(f"/jobs/{job_id}")
-    # The first tab loses the network for a moment, mid-job.
-    running_at_drop = server.client.get(f"/v1/jobs/{job_id}").json()["status"] == "running"
-    b.offline(True)
-    b.wait_until("document.body.dataset.stream === 'reconnecting'", timeout=30)
-    b.pump(1.0)
-    b.offline(False)
-    for tab in ("main", "late"):
-        with b.tab(tab):
-            b.wait_until("document.body.dataset.jobStatus === 'succeeded'", timeout=300)
-            b.wait_until("!document.getElementById('model-section').classList.contains('hidden')")
-    seqs = sse_seqs(server.client, job_id)
-    assert seqs == list(range(1, len(seqs) + 1))
-    for tab in ("main", "late"):
-        with b.tab(tab):
-            assert page_seqs(b) == seqs  # every event, each once, in order
-            assert b.tab_errors() == [] if tab == "late" else True
-            text = b.evaluate_raw("document.getElementById('model-box').textContent")
-            assert "console-job" in text and job_id in text  # the model and its lineage
-            assert b.evaluate_raw("document.querySelectorAll('#evals tbody tr').length") >= 3
-    assert running_at_drop or True
-    with b.tab("main"):
-        # While offline the browser logged failed requests; everything else is clean.
-        others = [e for e in b.tab_errors() if "ERR_INTERNET_DISCONNECTED" not in e]
-        assert others == [], others
-        assert nonblank(b.screenshot(shot_path("job")))
+    host, port = server.base_url.removeprefix("http://").split(":")
+    proxy = DropProxy((host, int(port)))
+    b.base_url = proxy.base_url  # this tab reaches the server through a line we can cut
+    try:
+        b.goto("/jobs/new")
+        b.type_into("input[name=total_steps]", "3000")
+        b.type_into("input[name=eval_every]", "1000")
+        b.type_into("input[name=eval_episodes]", "1")
+        b.type_into("input[name=model_name]", "console-job")
+        config = json.dumps({"learning_starts": 100, "buffer_size": 5000})
+        b.type_into("textarea[name=config]", config)
+        b.click("#job-submit")
+        b.wait_until("location.pathname.startsWith('/jobs/') && document.body.dataset.id")
+        b.wait_ready()
+        job_id = b.evaluate_raw("document.body.dataset.id")
+        # Once the job reports progress, a second tab opens the same page mid-job...
+        b.wait_until(
+            "Array.from(document.querySelectorAll('#event-log li'))"
+            ".some(li => li.dataset.type === 'progress')"
+        )
+        b.new_tab("late")
+        b.base_url = server.base_url
+        with b.tab("late"):
+            b.goto(f"/jobs/{job_id}")
+        # ...and the first one loses its connection while the job runs.
+        running = server.client.get(f"/v1/jobs/{job_id}").json()["status"] == "running"
+        dropped = proxy.drop()
+        for tab in ("main", "late"):
+            with b.tab(tab):
+                b.wait_until("document.body.dataset.jobStatus === 'succeeded'", timeout=300)
+                b.wait_until(
+                    "!document.getElementById('model-section').classList.contains('hidden')"
+                )
+        seqs = sse_seqs(server.client, job_id)
+        assert seqs == list(range(1, len(seqs) + 1))
+        for tab in ("main", "late"):
+            with b.tab(tab):
+                assert page_seqs(b) == seqs  # every event, each once, in order
+                text = b.evaluate_raw("document.getElementById('model-box').textContent")
+                assert "console-job" in text and job_id in text  # the model and its lineage
+                assert b.evaluate_raw("document.querySelectorAll('#evals tbody tr').length") == 3
+                assert b.evaluate_raw("document.querySelectorAll('#transitions tbody tr').length")
+                errors = b.tab_errors()
+                if tab == "main":  # the cut stream shows up as one failed load
+                    errors = [e for e in errors if "ERR_" not in e and "network error" not in e]
+                assert errors == [], errors
+        with b.tab("main"):
+            if running and dropped:
+                assert int(b.evaluate_raw("document.body.dataset.reconnects")) >= 1
+            assert nonblank(b.screenshot(shot_path("job")))
+    finally:
+        b.base_url = server.base_url
+        proxy.close()
     job = server.client.get(f"/v1/jobs/{job_id}").json()
     assert job["status"] == "succeeded" and job["model_name"] == "console-job"
 
@@ -253,10 +264,9 @@ def test_analysis_from_selected_episodes_shows_the_report(
     analysis_id = b.evaluate_raw("document.body.dataset.id")
     report = c.get(f"/v1/analyses/{analysis_id}").json()
     assert report["episode_ids"] == [ids[0]] and report["baseline_episode_ids"] == [ids[1]]
-    frames = b.call("Page.getFrameTree")["frameTree"].get("childFrames", [])
-    assert [f["frame"]["url"].split("/", 3)[-1] for f in frames] == [
-        f"v1/analyses/{analysis_id}?format=html"
-    ]
+    src = b.evaluate_raw("document.getElementById('report').src")
+    assert src == f"{b.base_url}/v1/analyses/{analysis_id}?format=html"
+    # The report is drawn in the frame (sandboxed, so the page can't read it; a screenshot can).
     assert nonblank(b.screenshot(clip_selector="#report"))
     assert b.tab_errors() == []
     assert nonblank(b.screenshot(shot_path("analysis")))
@@ -305,6 +315,7 @@ def test_pages_with_no_data_then_with_a_failed_episode_and_job(
                         "!document.getElementById('empty').classList.contains('hidden')"
                     ), path
                 assert b.tab_errors() == [], path
+            b.goto("/run")  # the form still works: the env's default model is the only choice
             assert b.evaluate_raw("document.querySelectorAll('#run-model option').length") == 1
 
             store = open_store(settings)

@@ -130,6 +130,7 @@
         onState: (s) => {
           streamState.textContent = s === "live" ? "live" : s === "ended" ? "" : s;
           document.body.dataset.stream = s;
+          if (s === "reconnecting") document.body.dataset.reconnects = String(Number(document.body.dataset.reconnects || 0) + 1);
           if (s === "ended") {
             if (state.status === "succeeded") showModel();
           }
