@@ -16,7 +16,7 @@ import socket
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +26,8 @@ from PIL import Image
 from test_report_browser import Chromium
 
 INSTALL = "apt-get update && apt-get install -y chromium  (or: make chromium)"
-WAIT_S = 120.0
-LINGER_RESET = b"\x01\x00\x00\x00\x00\x00\x00\x00"  # struct linger {on, 0 s}  # generous: waits end as soon as the condition holds
+WAIT_S = 120.0  # generous: waits end as soon as the condition holds
+LINGER_RESET = b"\x01\x00\x00\x00\x00\x00\x00\x00"  # struct linger {on, 0 s}: close = reset
 
 
 def require_chromium() -> None:
@@ -146,9 +146,7 @@ class ConsoleBrowser(Chromium):
 
     def click_at(self, x: float, y: float) -> None:
         for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
-            self.call(
-                "Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1
-            )
+            self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
 
     def click(self, selector: str, *, fraction: float | None = None) -> None:
         """A real mouse click on the element's centre (or at ``fraction`` of its width)."""
@@ -171,7 +169,9 @@ class ConsoleBrowser(Chromium):
         self.call("Input.dispatchKeyEvent", type="keyUp", key="Backspace", code="Backspace")
         self.call("Input.insertText", text=text)
 
-    def screenshot(self, path: Path | None = None, *, clip_selector: str | None = None) -> bytes:
+    def screenshot(
+        self, path: Path | None = None, *, clip_selector: str | None = None, full: bool = False
+    ) -> bytes:
         self.call("Page.bringToFront")  # a tab in the background draws no frames
         params: dict[str, Any] = {"format": "png"}
         if clip_selector is not None:
@@ -181,6 +181,12 @@ class ConsoleBrowser(Chromium):
                 " return [r.left + scrollX, r.top + scrollY, r.width, r.height]; })()"
             )
             params.update(clip={"x": x, "y": y, "width": w, "height": h, "scale": 1})
+            params["captureBeyondViewport"] = True
+        elif full:
+            w, h = self.evaluate_raw(
+                "[document.documentElement.scrollWidth, document.documentElement.scrollHeight]"
+            )
+            params.update(clip={"x": 0, "y": 0, "width": w, "height": min(h, 4000), "scale": 1})
             params["captureBeyondViewport"] = True
         else:
             self.evaluate_raw("window.scrollTo(0, 0)")
@@ -237,10 +243,8 @@ class DropProxy:
             pass
         finally:
             for s in (src, dst):
-                try:
+                with suppress(OSError):
                     s.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
 
     def drop(self) -> int:
         """Reset every connection open now; returns how many there were."""
@@ -249,15 +253,12 @@ class DropProxy:
         for s in sockets:
             # shutdown first: it wakes the pump threads blocked in recv (a bare close would not
             # release the socket while they hold it), then close with a reset.
-            for step in (
-                lambda: s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, LINGER_RESET),
-                lambda: s.shutdown(socket.SHUT_RDWR),
-                s.close,
-            ):
-                try:
-                    step()
-                except OSError:
-                    pass
+            with suppress(OSError):
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, LINGER_RESET)
+            with suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+            with suppress(OSError):
+                s.close()
         return len(sockets) // 2
 
     def close(self) -> None:

@@ -115,7 +115,10 @@ def test_run_an_episode_from_the_form_open_it_and_scrub(
 
     # Hover text of a band is its source and rationale; a click on a planner call shows it.
     tooltip = b.evaluate_raw("document.querySelector('rect.band title').textContent")
-    assert tooltip.startswith(timeline[0]["source"]) and timeline[0]["strategy"]["rationale"] in tooltip
+    assert (
+        tooltip.startswith(timeline[0]["source"])
+        and timeline[0]["strategy"]["rationale"] in tooltip
+    )
     b.click("rect.tick[data-index='2']")
     detail = b.evaluate_raw("document.getElementById('call-fields').textContent")
     call = calls[2]
@@ -123,7 +126,7 @@ def test_run_an_episode_from_the_form_open_it_and_scrub(
     assert f"Took effect at step{call['effective_step']}" in detail
     assert (call["prompt_hash"] or "–") in detail
     assert b.tab_errors() == []
-    png = b.screenshot(shot_path("episode-cartpole"))
+    png = b.screenshot(shot_path("episode-cartpole"), full=True)
     assert nonblank(png)
 
 
@@ -170,7 +173,7 @@ def test_video_plays_and_scrubs_frame_by_frame(server: LiveServer, browser: Cons
     b.pump(0.3)
     assert b.evaluate_raw("document.getElementById('scrubber').value") == paused
     assert b.tab_errors() == []
-    assert nonblank(b.screenshot(shot_path("episode-videopinball")))
+    assert nonblank(b.screenshot(shot_path("episode-videopinball"), full=True))
 
 
 def sse_seqs(client: httpx.Client, job_id: str) -> list[int]:
@@ -238,7 +241,7 @@ def test_job_page_follows_a_job_to_succeeded_across_a_network_drop(
         with b.tab("main"):
             if running and dropped:
                 assert int(b.evaluate_raw("document.body.dataset.reconnects")) >= 1
-            assert nonblank(b.screenshot(shot_path("job")))
+            assert nonblank(b.screenshot(shot_path("job"), full=True))
     finally:
         b.base_url = server.base_url
         proxy.close()
@@ -269,7 +272,7 @@ def test_analysis_from_selected_episodes_shows_the_report(
     # The report is drawn in the frame (sandboxed, so the page can't read it; a screenshot can).
     assert nonblank(b.screenshot(clip_selector="#report"))
     assert b.tab_errors() == []
-    assert nonblank(b.screenshot(shot_path("analysis")))
+    assert nonblank(b.screenshot(shot_path("analysis"), full=True))
 
 
 def test_lists_and_narrow_screens(server: LiveServer, browser: ConsoleBrowser) -> None:
@@ -285,7 +288,7 @@ def test_lists_and_narrow_screens(server: LiveServer, browser: ConsoleBrowser) -
             # Nothing wider than the screen (tables scroll inside their own box).
             assert b.evaluate_raw("document.documentElement.scrollWidth") <= 390
             assert b.tab_errors() == []
-        episode_id = b.evaluate_raw("1") and server.client.get("/v1/episodes").json()["items"][-1]["id"]
+        episode_id = server.client.get("/v1/episodes").json()["items"][-1]["id"]
         b.goto(f"/episodes/{episode_id}")
         assert b.evaluate_raw("document.documentElement.scrollWidth") <= 390
         assert nonblank(b.screenshot(shot_path("episode-390px")))
@@ -336,12 +339,16 @@ def test_pages_with_no_data_then_with_a_failed_episode_and_job(
             poll(lambda: live.client.get(f"/v1/jobs/{job.id}").json(), lambda j: j["error"])
 
             b.goto("/episodes")
-            assert b.evaluate_raw("document.querySelector('tbody tr .badge').textContent") == "failed"
+            assert (
+                b.evaluate_raw("document.querySelector('tbody tr .badge').textContent") == "failed"
+            )
             assert HOSTILE in b.evaluate_raw("document.querySelector('tbody').textContent")
             b.goto(f"/episodes/{row.id}")
             assert f"Failed: boom: {HOSTILE}" in b.evaluate_raw("document.body.textContent")
             b.goto("/jobs")
-            assert b.evaluate_raw("document.querySelector('tbody tr .badge').textContent") == "failed"
+            assert (
+                b.evaluate_raw("document.querySelector('tbody tr .badge').textContent") == "failed"
+            )
             b.goto(f"/jobs/{job.id}")
             b.wait_until("document.body.dataset.stream === 'ended'")
             text = b.evaluate_raw("document.getElementById('job-error').textContent")
@@ -353,3 +360,122 @@ def test_pages_with_no_data_then_with_a_failed_episode_and_job(
             assert b.tab_errors() == []
         finally:
             b.close()
+
+
+# --------------------------------------------------------------------------- a long episode
+
+
+def store_long_episode(settings: Settings, n: int = 27_000, frames: int = 4_000) -> str:
+    """A Video-Pinball-sized episode (27,000 steps, 270 strategies, a 4,000-frame GIF) stored
+    the way the runner stores one, without spending minutes playing it."""
+    from hybrid_agent.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
+    from hybrid_agent.planner.protocol import PlannerCall
+    from hybrid_agent.planner.schemas import Strategy
+    from hybrid_agent.store.episodes import VideoFile
+
+    rng = np.random.default_rng(0)
+    rewards = np.where(rng.random(n) < 0.03, rng.choice([100.0, 1000.0], n), 0.0)
+    steps = {
+        "actions": rng.integers(0, 9, n),
+        "rewards": rewards,
+        "shaped_rewards": rewards - 10.0 * (np.arange(n) % 5400 == 5399),
+        "lives": 5 - np.arange(n) // 5400,
+        "q_max": rng.normal(500, 50, n),
+        "q_mean": rng.normal(400, 50, n),
+        "q_taken": rng.normal(450, 50, n),
+        "obs_hash": rng.integers(1, 2**63, n, dtype=np.uint64),
+    }
+    sources = ["rules", "llm", "fallback:timeout", "expired"]
+    strategies, calls = [], []
+    for i, s in enumerate(range(0, n, 100)):
+        source = sources[i % 4]
+        strategies.append(
+            StrategyChange(
+                step=s + 1, requested_at_step=s, source=source, latency_ms=12.5,
+                strategy=Strategy(horizon=100, rationale=f"band {i} <b>not bold</b>"),
+            )
+        )  # fmt: skip
+        calls.append(
+            PlannerCall(
+                capability="strategy", backend="llm" if source != "rules" else "rules",
+                prompt_hash=f"{i:016x}", latency_ms=12.5, requested_at_step=s,
+                effective_step=s + 1, outcome="fallback" if source.startswith("f") else "ok",
+                fallback_reason="timeout" if source.startswith("f") else None,
+            )
+        )  # fmt: skip
+    record = EpisodeRecord(
+        env_id="ALE/VideoPinball-v5", model=None, planner="llm", seed=0,
+        steps={k: np.asarray(v).astype(STEP_ARRAYS[k]) for k, v in steps.items()},
+        features={f: rng.random(n) for f in ("ball_x", "ball_y", "score")},
+        action_names=["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN", "UPFIRE", "RFIRE", "LFIRE"],
+        truncated=True, strategies=strategies, planner_calls=calls,
+    )  # fmt: skip
+    # A 4,000-frame 160x210 GIF: a playfield with a moving ball (palette images, no quantizing).
+    base = np.zeros((210, 160), np.uint8)
+    base[20:190:10, :] = 1
+    images = []
+    for f in range(frames):
+        img = base.copy()
+        y, x = 30 + (f * 3) % 150, 10 + (f * 7) % 140
+        img[y : y + 6, x : x + 6] = 2
+        images.append(Image.fromarray(img, "P"))
+    for im in images:
+        im.putpalette([0, 0, 0, 110, 80, 200, 255, 255, 255] + [0] * 759)
+    out = io.BytesIO()
+    images[0].save(out, format="GIF", save_all=True, append_images=images[1:], duration=40, loop=0)
+    store = open_store(settings)
+    try:
+        episodes = EpisodeRepository(store)
+        row = episodes.create(
+            env_id=record.env_id, model=None, planner="llm", planner_mode="async", every_n=100,
+            seed=0, max_steps=None, record_video=True, spec={}, untrained=True,
+            action_names=record.action_names,
+        )  # fmt: skip
+        episodes.complete(row.id, record, video=VideoFile("video.gif", out.getvalue()))
+        return row.id
+    finally:
+        store.close()
+
+
+def test_a_27000_step_episode_page_is_interactive_fast(
+    server: LiveServer, browser: ConsoleBrowser
+) -> None:
+    episode_id = store_long_episode(server.settings)
+    b = browser
+    timings = []
+    for _ in range(2):  # a cold and a warm load (assets cached)
+        b.goto(f"/episodes/{episode_id}")
+        timings.append(round(b.evaluate_raw("window.__consoleReadyMs")))
+    step_requests = [
+        e
+        for e in b.events[b.marks["main"] :]
+        if e.get("method") == "Network.requestWillBeSent"
+        and "/steps?" in e["params"]["request"]["url"]
+    ]
+    assert len(step_requests) == 6  # 27,000 steps in pages of 5,000, fetched together
+    assert b.evaluate_raw("document.getElementById('scrubber').max") == "26999"
+    assert b.evaluate_raw("document.querySelectorAll('rect.band').length") == 270
+    assert b.evaluate_raw("document.getElementById('video').dataset.frames") == "4000"
+    # Plots are downsampled: no path has more points than a few per pixel column.
+    longest = b.evaluate_raw(
+        "Math.max(...Array.from(document.querySelectorAll('path.series'))"
+        ".map(p => p.getAttribute('d').split(/[LMHV]/).length))"
+    )
+    assert longest < 4 * 1280
+    # Scrub to the end and back: the right frame and the API's strategy at that step.
+    timeline = server.client.get(f"/v1/episodes/{episode_id}/strategies").json()["items"]
+    for step in (26_999, 13_550, 5):
+        b.evaluate_raw(
+            f"(() => {{ const s = document.getElementById('scrubber'); s.value = '{step}';"
+            " s.dispatchEvent(new Event('input')); })()"
+        )
+        frame = int(b.evaluate_raw("document.getElementById('video').dataset.frame"))
+        assert frame == round(step * 3999 / 27_000)
+        readout = b.evaluate_raw("JSON.stringify(document.getElementById('readout').dataset)")
+        expected = [s for s in timeline if s["step"] <= step]
+        assert json.loads(readout)["strategySource"] == (expected[-1]["source"] if expected else "")
+    assert b.tab_errors() == []
+    print(f"27,000-step episode page interactive after {timings} ms (cold, warm)")
+    if shot_path("x") is not None:
+        assert nonblank(b.screenshot(shot_path("episode-27000-steps"), full=True))
+        (SHOTS / "timing.json").write_text(json.dumps({"ready_ms_cold_warm": timings}) + "\n")

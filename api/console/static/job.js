@@ -14,7 +14,7 @@
     $("#page-title").textContent = `Job ${job.id.slice(0, 8)} · ${job.kind} · ${job.env_id}`;
     const total = job.spec.total_steps;
     const state = { status: job.status, progress: { ...job.progress }, attempt: job.attempt };
-    const curve = { steps: [], ret: [], eps: [], evalSteps: [], evalMean: [] };
+    const curve = { steps: [], eps: [], retSteps: [], ret: [], evalSteps: [], evalMean: [] };
     const seen = new Set();
 
     const plots = $("#job-plots");
@@ -24,7 +24,7 @@
       clear(plots);
       charts.length = 0;
       const ret = new Plot.LineChart(plots, { id: "job-return", title: "Return", xDomain: xDomain(), height: 140,
-        series: [{ name: "recent mean (training)", xs: curve.steps, ys: curve.ret, cls: "c0" },
+        series: [{ name: "recent mean (training)", xs: curve.retSteps, ys: curve.ret, cls: "c0" },
           { name: "eval mean", xs: curve.evalSteps, ys: curve.evalMean, cls: "c1" }] });
       const eps = new Plot.LineChart(plots, { id: "job-epsilon", title: "ε (exploration)", xDomain: xDomain(), height: 90,
         series: [{ name: "ε", xs: curve.steps, ys: curve.eps, cls: "c2" }] });
@@ -65,6 +65,15 @@
       $("#event-log").append(el("li", { dataset: { seq: ev.id, type: ev.type } }, el("span", { class: "seq", text: `#${ev.id}` }), " ", text));
     }
 
+    function addReturn(step, value) {
+      // Training return from progress and eval reports, kept in step order.
+      if (value === null || value === undefined) return;
+      let i = curve.retSteps.length;
+      while (i > 0 && curve.retSteps[i - 1] > step) i--;
+      curve.retSteps.splice(i, 0, step);
+      curve.ret.splice(i, 0, value);
+    }
+
     function onEvent(ev) {
       if (seen.has(ev.id)) return; // the stream already drops repeats; belt and braces
       seen.add(ev.id);
@@ -77,10 +86,11 @@
       } else if (ev.type === "progress") {
         state.progress = d;
         curve.steps.push(d.step);
-        curve.ret.push(d.recent_mean_raw_return ?? null);
         curve.eps.push(d.epsilon ?? null);
+        addReturn(d.step, d.recent_mean_raw_return);
         redraw();
       } else if (ev.type === "metric") {
+        addReturn(d.step, d.train_mean_return);
         curve.evalSteps.push(d.step);
         curve.evalMean.push(d.eval_mean_return ?? null);
         $("#evals tbody").append(el("tr", {}, el("td", { class: "num", text: fmtNum(d.step) }), el("td", { text: d.stage ?? "–" }),
