@@ -9,14 +9,14 @@ the same env, with the same actions and observations, are added as skills by the
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from hybrid_agent.envs import action_names, make_env
+from hybrid_agent.envs import SPACE_OVERRIDES, action_names, make_env
 from hybrid_agent.executor.checkpoint import load_network, read_meta
 from hybrid_agent.executor.config import get_preset
 from hybrid_agent.executor.executor import Executor
@@ -41,6 +41,9 @@ class ResolvedModel:
     obs_shape: tuple[int, ...]
     obs_dtype: np.dtype[Any]
     untrained: bool
+    # The env overrides the model was trained under that change the env's spaces (e.g. the
+    # Video Pinball executor without nudge actions): episodes and sessions build their env so.
+    env_overrides: dict[str, Any] = field(default_factory=dict)
 
     def executor(self, *, seed: int) -> Executor:
         return Executor(networks=self.networks, action_names=self.action_names, seed=seed)
@@ -52,6 +55,7 @@ class _Loaded:
     action_names: list[str]
     obs_shape: tuple[int, ...]
     obs_dtype: np.dtype[Any]
+    env_overrides: dict[str, Any] = field(default_factory=dict)
 
 
 class ExecutorCache:
@@ -102,6 +106,7 @@ class ExecutorCache:
             obs_shape=base.obs_shape,
             obs_dtype=base.obs_dtype,
             untrained=False,
+            env_overrides=base.env_overrides,
         )
 
     def _load(self, row: ModelRow) -> _Loaded:
@@ -115,6 +120,9 @@ class ExecutorCache:
                     action_names=list(meta.action_names),
                     obs_shape=tuple(meta.observation.shape),
                     obs_dtype=np.dtype(meta.observation.dtype),
+                    env_overrides={
+                        k: v for k, v in meta.env_overrides.items() if k in SPACE_OVERRIDES
+                    },
                 )
                 self._loaded[key] = loaded
             return loaded

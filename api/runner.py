@@ -88,7 +88,10 @@ class EpisodeRunner:
             else None
         )
         env = make_env(
-            spec.env_id, seed=seed, render_mode="rgb_array" if spec.record_video else None
+            spec.env_id,
+            seed=seed,
+            render_mode="rgb_array" if spec.record_video else None,
+            **resolved.env_overrides,
         )
         try:
             agent = HybridAgent(

@@ -252,7 +252,7 @@ class SessionManager:
                 f"ones to expire after {self.ttl_s:g} s"
             )
         env_id = model.env_id
-        env = None if client_env else make_env(env_id, seed=seed)
+        env = None if client_env else make_env(env_id, seed=seed, **model.env_overrides)
         # Client-side Atari envs can't be described here (features come from the emulator's
         # RAM): the caller sends them with each act. The agent still knows their names.
         describer = (

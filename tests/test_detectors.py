@@ -143,6 +143,28 @@ def test_reward_drought_fires_on_a_long_zero_stretch() -> None:
     assert "41-499" in f.summary
 
 
+def test_a_tilted_drought_names_the_dominant_action_and_the_tilt() -> None:
+    n = 600
+    rewards = np.zeros(n)
+    rewards[:100:10] = 100.0  # scoring stops at step 91
+    actions = np.zeros(n, dtype=np.int64)
+    actions[91:] = NAMES.index("UP")  # one action dominates the drought ...
+    tilted = np.zeros(n, dtype=np.float32)
+    tilted[120:] = 1.0  # ... and the table is tilted for most of it
+    rec = record(n, rewards=rewards, shaped_rewards=rewards, actions=actions,
+                 features={"tilted": tilted})  # fmt: skip
+    [drought] = detect_reward_drought(rec, "t")
+    ev = drought.evidence[0]
+    assert "UP took 100% of them" in drought.summary and "tilted on 94%" in drought.summary
+    assert ev.metrics["top_action_share"] == 1.0 and ev.metrics["tilted_share"] == 0.943
+    [collapse] = detect_action_collapse(rec, "t")
+    assert "UP takes" in collapse.summary and "tilted on 80%" in collapse.summary
+    assert collapse.evidence[0].metrics["tilted_share"] == 0.8
+    # Without a tilt feature the findings say nothing about tilting.
+    [plain] = detect_reward_drought(record(n, rewards=rewards, shaped_rewards=rewards))
+    assert "tilted" not in plain.summary and "tilted_share" not in plain.evidence[0].metrics
+
+
 def test_reward_drought_critical_without_any_reward() -> None:
     zero = np.zeros(300)
     [f] = detect_reward_drought(record(300, rewards=zero, shaped_rewards=zero))

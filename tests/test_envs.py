@@ -234,7 +234,7 @@ def test_validate_overrides_returns_typed_values() -> None:
     assert isinstance(
         validate_overrides(VP, {"repeat_action_probability": 1})["repeat_action_probability"], float
     )
-    assert set(ENV_OVERRIDES) == {"all", "atari", "MountainCar-v0"}
+    assert set(ENV_OVERRIDES) == {"all", "atari", "ALE/VideoPinball-v5", "MountainCar-v0"}
 
 
 def test_env_family() -> None:
@@ -265,6 +265,7 @@ def test_task_info() -> None:
         "max_episode_steps",
         "mode",
         "noop_max",
+        "nudge",
         "repeat_action_probability",
     ]
     assert "sticky actions p=0.25" in vp.description
@@ -282,3 +283,23 @@ def test_task_info() -> None:
     assert car.env_overrides == ["goal_velocity", "max_episode_steps"]
     with pytest.raises(ValueError, match="'noop_max'"):
         task_info("MountainCar-v0", noop_max=3)
+
+
+def test_video_pinball_without_nudges_keeps_names_and_order() -> None:
+    env = make_env(VP, seed=0, nudge=0, repeat_action_probability=0.0)
+    names = action_names(env)
+    assert names == ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN"]
+    assert env.action_space.n == 6
+    full = make_env(VP, seed=0, repeat_action_probability=0.0)
+    # The same action by name drives the same game: identical observations step by step.
+    a, _ = env.reset(seed=5)
+    b, _ = full.reset(seed=5)
+    for name in ["DOWN"] * 12 + ["FIRE", "LEFT", "RIGHT", "UP", "NOOP"] * 10:
+        a, *_ = env.step(names.index(name))
+        b, *_ = full.step(action_names(full).index(name))
+        np.testing.assert_array_equal(a, b)
+    assert task_info(VP, nudge=0).action_names == names
+    with pytest.raises(ValueError, match="'nudge'"):
+        make_env("ALE/Breakout-v5", nudge=0)
+    env.close()
+    full.close()

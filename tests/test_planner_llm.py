@@ -43,6 +43,7 @@ from hybrid_agent.planner import (
     Suggestion,
     TaskInfo,
 )
+from hybrid_agent.planner.feature_schema import narrow_to_features
 from hybrid_agent.planner.llm import retry_after_s
 from hybrid_agent.planner.schemas import schema_hash
 from hybrid_agent.planner.wire import to_wire, wire_schema
@@ -183,11 +184,33 @@ def test_valid_answer_for_each_capability(
     assert body["max_tokens"] == 1024
     fmt = body["response_format"]
     assert fmt["type"] == "json_schema" and fmt["json_schema"]["strict"] is True
-    assert fmt["json_schema"]["schema"] == wire_schema(type(answer))
+    expected = wire_schema(type(answer))
+    if capability == "strategy":  # the rule features are narrowed to the context's
+        expected = narrow_to_features(expected, data)
+    assert fmt["json_schema"]["schema"] == expected
     system, user = body["messages"]
     assert system["role"] == "system" and user["role"] == "user"
     data_json = user["content"].split("<data>\n", 1)[1].rsplit("\n</data>", 1)[0]
     assert json.loads(data_json) == data.model_dump(mode="json")
+
+
+def test_strategy_schema_names_the_features_and_their_ranges(openai_stub: OpenAIStub) -> None:
+    ctx = CTX.model_copy(
+        update={
+            "features": {"ball_x": 40.0, "ball_y": 170.0},
+            "feature_ranges": {"ball_x": (0.0, 255.0), "ball_y": (0.0, 255.0)},
+        }
+    )
+    openai_stub.script(chat_reply(to_wire(GOOD_STRATEGY)))
+    make(openai_stub).strategy(ctx)
+    schema = openai_stub.requests[0].body["response_format"]["json_schema"]["schema"]
+    rules = next(n for n in schema["properties"]["rules"]["anyOf"] if n.get("type") == "array")
+    feature = rules["items"]["properties"]["when"]["items"]["properties"]["feature"]
+    assert feature["enum"] == ["ball_x", "ball_y"]
+    assert "ball_y in [0, 255]" in feature["description"]
+    # The shared wire schema is untouched (a fresh copy is narrowed per request).
+    plain = wire_schema(Strategy)["properties"]["rules"]["anyOf"][0]["items"]
+    assert "enum" not in plain["properties"]["when"]["items"]["properties"]["feature"]
 
 
 def test_strategy_call_records_the_step_and_sends_the_api_key(openai_stub: OpenAIStub) -> None:

@@ -1,6 +1,7 @@
 """Environments: ``make_env`` with DQN preprocessing, action names, state describers,
 the override whitelist, ``TaskInfo`` for planners, and the reward-shaping wrapper."""
 
+from hybrid_agent.envs.action_subset import PINBALL_NUDGE_ACTIONS, DropActions
 from hybrid_agent.envs.describers import (
     AtariDescriber,
     ClassicControlDescriber,
@@ -14,6 +15,7 @@ from hybrid_agent.envs.fire_reset import FireOnReset
 from hybrid_agent.envs.life_loss import LifeLossInfo
 from hybrid_agent.envs.overrides import (
     ENV_OVERRIDES,
+    SPACE_OVERRIDES,
     OverrideSpec,
     allowed_overrides,
     validate_overrides,
@@ -23,9 +25,12 @@ from hybrid_agent.envs.shaping import RewardShapingWrapper
 __all__ = [
     "CLASSIC_CONTROL",
     "ENV_OVERRIDES",
+    "PINBALL_NUDGE_ACTIONS",
+    "SPACE_OVERRIDES",
     "AtariDescriber",
     "ClassicControlDescriber",
     "Describer",
+    "DropActions",
     "FireOnReset",
     "LifeLossInfo",
     "OverrideSpec",

@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation, TimeLimit
 
+from hybrid_agent.envs.action_subset import PINBALL_NUDGE_ACTIONS, DropActions
 from hybrid_agent.envs.describers import describer_for
 from hybrid_agent.envs.families import (
     ATARI_NOTES,
@@ -91,6 +92,7 @@ def _make_atari(
 ) -> gym.Env[Any, Any]:
     register_ale()
     noop_max = int(overrides.pop("noop_max", NOOP_MAX))
+    nudge = bool(overrides.pop("nudge", 1))
     overrides.setdefault("repeat_action_probability", STICKY_ACTIONS)
     env: gym.Env[Any, Any] = gym.make(
         env_id,
@@ -109,7 +111,10 @@ def _make_atari(
     if "FIRE" in action_names(env):
         env = FireOnReset(env)
     env = LifeLossInfo(env)
-    return FrameStackObservation(env, stack_size=FRAME_STACK)
+    env = FrameStackObservation(env, stack_size=FRAME_STACK)
+    if not nudge:  # outermost of the game's wrappers: FireOnReset indexes the full action set
+        env = DropActions(env, PINBALL_NUDGE_ACTIONS)
+    return env
 
 
 def task_info(env_id: str, *, full_action_space: bool = False, **overrides: Any) -> TaskInfo:

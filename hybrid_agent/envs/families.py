@@ -86,6 +86,11 @@ def action_names(env: gym.Env[Any, Any]) -> list[str]:
     supported classic-control envs, and ``get_action_meanings()`` for any other env that has
     it (the ALE convention, so custom envs can name their actions the same way).
     """
+    try:  # a DropActions wrapper names the actions it kept
+        kept: list[str] = env.get_wrapper_attr("kept_action_names")
+        return list(kept)
+    except AttributeError:
+        pass
     base = env.unwrapped
     meanings = getattr(base, "get_action_meanings", None)
     if meanings is not None:

@@ -59,12 +59,25 @@ _OVERRIDES: dict[str, dict[str, OverrideSpec]] = {
         ),
         "noop_max": OverrideSpec(int, 0, 30, "Most random no-ops at the start of an episode."),
     },
+    "ALE/VideoPinball-v5": {
+        "nudge": OverrideSpec(
+            int,
+            0,
+            1,
+            "0 = drop the nudge actions UPFIRE, RIGHTFIRE, LEFTFIRE (held, they tilt the table); "
+            "1 = keep them (the default).",
+        ),
+    },
     "MountainCar-v0": {
         "goal_velocity": OverrideSpec(
             float, 0.0, 0.07, "Velocity the car must have at the flag (max speed is 0.07)."
         ),
     },
 }
+# Overrides that change an env's action or observation space: a model trained under them can
+# only act in an env built with them too (the service does so from the model's metadata).
+SPACE_OVERRIDES = frozenset({"nudge"})
+
 ENV_OVERRIDES: Mapping[str, Mapping[str, OverrideSpec]] = MappingProxyType(
     {key: MappingProxyType(specs) for key, specs in _OVERRIDES.items()}
 )

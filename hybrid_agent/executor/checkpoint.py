@@ -73,6 +73,11 @@ class CheckpointMeta(BaseModel):
     metrics: dict[str, float] = Field(default_factory=dict, max_length=256)
     reward_spec: RewardSpec | None = None
     env_overrides: dict[str, bool | int | float | str] = Field(default_factory=dict)
+    lineage: dict[str, Annotated[str, Field(max_length=1000)]] = Field(
+        default_factory=dict,
+        max_length=32,
+        description="Where the weights came from (run, command, checkpoint, machine), as text.",
+    )
     created_at: str = Field("", max_length=64)
     hybrid_agent_version: str = Field("", max_length=64)
 

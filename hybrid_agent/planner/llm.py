@@ -51,6 +51,7 @@ from hybrid_agent.planner.checks import (
     reward_problems,
     strategy_problems,
 )
+from hybrid_agent.planner.feature_schema import narrow_to_features
 from hybrid_agent.planner.protocol import Capability, Outcome, Planned, PlannerCall, Stopwatch
 from hybrid_agent.planner.rules import RulesPlanner
 from hybrid_agent.planner.schemas import (
@@ -181,6 +182,7 @@ class LLMPlanner:
             check=lambda answer: strategy_problems(answer, ctx),
             fallback=lambda: self.rules.strategy(ctx).value,
             step=ctx.step,
+            narrow=lambda schema: narrow_to_features(schema, ctx),
         )
 
     def reward_shaping(self, task: TaskInfo) -> Planned[RewardSpec]:
@@ -221,10 +223,13 @@ class LLMPlanner:
         check: Callable[[T], list[str]],
         fallback: Callable[[], T],
         step: int | None = None,
+        narrow: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
     ) -> Planned[T]:
         watch = Stopwatch()
         s = self.settings
         schema = wire_schema(answer_model)
+        if narrow is not None:
+            schema = narrow(schema)
         key = cache_key(
             model=s.model, messages=messages, schema=schema, temperature=s.temperature, seed=s.seed
         )

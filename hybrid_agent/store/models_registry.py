@@ -54,7 +54,8 @@ class ModelRegistry:
         """Insert or update the model ``name`` (its ``meta.json`` is read when ``meta`` is None).
 
         ``metrics`` defaults to the metadata's ``metrics``; ``lineage`` (job id, config,
-        curriculum, reward spec...) is kept as given.
+        curriculum, reward spec...) is kept as given, else taken from the metadata's
+        ``lineage`` when it has one (a shipped model says how it was trained).
         """
         if not MODEL_NAME.fullmatch(name):
             raise ValueError(f"model name {name!r} must match {MODEL_NAME.pattern}")
@@ -62,6 +63,8 @@ class ModelRegistry:
             raise ValueError(f"source {source!r} is not one of {SOURCES}")
         path = path.resolve()
         meta = read_meta(path) if meta is None else meta
+        if lineage is None and meta.get("lineage"):
+            lineage = dict(meta["lineage"])
         values = {
             "path": str(path),
             "env_id": str(meta["env_id"]),
