@@ -1,10 +1,12 @@
-"""API keys: when ``settings.api_keys`` is non-empty every ``/v1`` route needs ``X-API-Key``.
+"""API keys: when ``settings.api_keys`` is non-empty every request needs ``X-API-Key``.
 
-The check is a pure ASGI middleware rather than a route dependency: it covers every ``/v1``
-router (including ones added later to ``api.routers.ROUTERS``) and costs one header scan instead
-of a dependency resolution per request on the act path. :func:`document_api_keys` adds the
-scheme to the OpenAPI document. System routes (``/livez``, ``/readyz``, ``/metrics``) and the
-docs stay open.
+The check is a pure ASGI middleware rather than a route dependency: it covers every router
+(including ones added later to ``api.routers.ROUTERS``) and costs one header scan instead of a
+dependency resolution per request on the act path. :func:`document_api_keys` adds the scheme to
+the OpenAPI document. It denies by default: only the system routes (``/livez``, ``/readyz``,
+``/metrics``) and the docs (:data:`OPEN_PATHS`) stay open, matched on the path relative to the
+app's ``root_path`` (``uvicorn --root-path``, or the app mounted under a prefix), which is the
+path the router matches too.
 
 Without keys the service is open, which is why ``hybrid-agent serve`` then refuses to bind
 anything but a loopback address (:func:`check_bind`).
@@ -25,7 +27,23 @@ from hybrid_agent.config import Settings
 
 API_KEY_HEADER = "X-API-Key"
 PROTECTED_PREFIX = "/v1/"
+OPEN_PATHS = frozenset(
+    {"/livez", "/readyz", "/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"}
+)
 _HEADER = API_KEY_HEADER.lower().encode()
+
+
+def route_path(scope: Scope) -> str:
+    """The request path relative to ``root_path``: what the router matches against.
+
+    Servers put the root path into ``scope["path"]`` too (``/api/v1/models`` under
+    ``--root-path /api``); the router strips it, and so must every check on the path.
+    """
+    path: str = scope["path"]
+    root: str = scope.get("root_path", "")
+    if root and path.startswith(root) and (len(path) == len(root) or path[len(root)] == "/"):
+        return path[len(root) :] or "/"
+    return path
 
 
 def key_matches(given: bytes, settings: Settings) -> bool:
@@ -45,7 +63,7 @@ class APIKeyMiddleware:
         if (
             scope["type"] == "http"
             and self.settings.api_keys
-            and scope["path"].startswith(PROTECTED_PREFIX)
+            and route_path(scope) not in OPEN_PATHS
         ):
             given = next((v for k, v in scope["headers"] if k == _HEADER), None)
             if given is None or not key_matches(given, self.settings):

@@ -56,16 +56,29 @@ def server_settings_for(tmp_path: Path, **overrides: Any) -> Settings:
 
 @contextmanager
 def run_server(
-    settings: Settings, *, app_factory: Callable[[Settings], FastAPI] = create_app
+    settings: Settings,
+    *,
+    app_factory: Callable[[Settings], FastAPI] = create_app,
+    root_path: str = "",
 ) -> Iterator[LiveServer]:
-    """Start ``app_factory(settings)`` under uvicorn on 127.0.0.1:<free port>; stop it on exit."""
+    """Start ``app_factory(settings)`` under uvicorn on 127.0.0.1:<free port>; stop it on exit.
+
+    ``root_path`` is uvicorn's ``--root-path``: the app is told it lives under that prefix, as
+    behind a proxy that strips it, so requests still go to ``/v1/...``.
+    """
     app = app_factory(settings)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     server = uvicorn.Server(
-        uvicorn.Config(app, log_level="warning", lifespan="on", timeout_graceful_shutdown=30)
+        uvicorn.Config(
+            app,
+            log_level="warning",
+            lifespan="on",
+            timeout_graceful_shutdown=30,
+            root_path=root_path,
+        )
     )
     thread = threading.Thread(
         target=server.run, kwargs={"sockets": [sock]}, name=f"uvicorn-{port}", daemon=True

@@ -101,6 +101,25 @@ def test_api_keys_guard_v1_but_not_health(tmp_path: Path) -> None:
         assert r.status_code == 201
 
 
+ROOT_KEY = "a-root-path-test-key-0123456789"
+
+
+def test_api_keys_are_checked_under_a_root_path(tmp_path: Path) -> None:
+    """Under ``--root-path`` the ASGI path starts with the prefix; the check must still apply."""
+    settings = server_settings_for(tmp_path, api_keys=[ROOT_KEY])
+    with run_server(settings, root_path="/api") as live:
+        c = live.client  # a proxy in front would strip /api; the app sees /api/v1/...
+        for path in ("/v1/models", "/v1/sessions/x/act", "/v1/nothing-here", "/", "/docsx"):
+            r = c.post(path, json={}) if path.endswith("/act") else c.get(path)
+            assert r.status_code == 401, (path, r.status_code)
+            assert r.headers["content-type"] == PROBLEM
+        assert c.get("/v1/models", headers={"X-API-Key": ROOT_KEY}).status_code == 200
+        for path in ("/livez", "/readyz", "/metrics", "/openapi.json", "/docs"):
+            assert c.get(path).status_code == 200, path
+        # Deny by default: a path outside every route needs the key too.
+        assert c.get("/api/v1/models").status_code == 401
+
+
 def test_without_keys_only_loopback_is_allowed() -> None:
     open_settings = get_settings()
     for host in ("127.0.0.1", "::1", "localhost", "127.0.0.2"):

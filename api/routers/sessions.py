@@ -16,6 +16,7 @@ from fastapi import APIRouter, Path, Request, Response, status
 from pydantic import ValidationError
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from api.auth import route_path
 from api.deps import ExecutorsDep, MetricsDep, SessionsDep, SettingsDep
 from api.errors import (
     ProblemError,
@@ -231,7 +232,7 @@ class ActFastPath:
         self._route = next(r for r in router.routes if getattr(r, "name", None) == "act_session")
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        match = self._PATH.match(scope["path"]) if scope["type"] == "http" else None
+        match = self._PATH.match(route_path(scope)) if scope["type"] == "http" else None
         if match is None or scope["method"] != "POST":
             await self.app(scope, receive, send)
             return
