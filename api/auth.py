@@ -9,7 +9,10 @@ app's ``root_path`` (``uvicorn --root-path``, or the app mounted under a prefix)
 path the router matches too.
 
 Without keys the service is open, which is why ``hybrid-agent serve`` then refuses to bind
-anything but a loopback address (:func:`check_bind`).
+anything but a loopback address (:func:`check_bind`), and why the middleware then answers only
+requests whose ``Host`` is a loopback name (``localhost``, ``127.0.0.0/8``, ``[::1]``, with an
+optional port): a web page on some other origin can point its own DNS name at 127.0.0.1 (DNS
+rebinding), but its requests still carry that name as ``Host``.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ OPEN_PATHS = frozenset(
     {"/livez", "/readyz", "/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"}
 )
 _HEADER = API_KEY_HEADER.lower().encode()
+_HOST = b"host"
 
 
 def route_path(scope: Scope) -> str:
@@ -60,7 +64,19 @@ class APIKeyMiddleware:
         self.settings = settings
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if (
+        if scope["type"] == "http" and not self.settings.api_keys:
+            host = next((v for k, v in scope["headers"] if k == _HOST), None)
+            if host is None or not is_loopback_host(host):
+                error = ProblemError(
+                    403,
+                    "without API keys the service answers only requests addressed to a loopback "
+                    "host (localhost, 127.0.0.1, [::1]); set HYBRID_AGENT_API_KEYS to serve "
+                    "other host names",
+                    kind="host-not-allowed",
+                )
+                await error.as_response(scope["path"])(scope, receive, send)
+                return
+        elif (
             scope["type"] == "http"
             and self.settings.api_keys
             and route_path(scope) not in OPEN_PATHS
@@ -107,6 +123,31 @@ def is_loopback(host: str) -> bool:
         return True
     try:
         return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def is_loopback_host(header: bytes) -> bool:
+    """Whether a ``Host`` header names a loopback host: ``localhost``, 127.0.0.0/8 or ``[::1]``,
+    each with an optional port."""
+    try:
+        host = header.decode("ascii").strip().lower()
+    except UnicodeDecodeError:
+        return False
+    if host.startswith("["):  # [v6] or [v6]:port
+        inner, sep, rest = host[1:].partition("]")
+        if not sep or (rest and not (rest.startswith(":") and rest[1:].isdigit())):
+            return False
+        return _is_loopback_ip(inner)
+    name, _, port = host.partition(":")
+    if port and not port.isdigit():
+        return False
+    return name == "localhost" or _is_loopback_ip(name)
+
+
+def _is_loopback_ip(text: str) -> bool:
+    try:
+        return ipaddress.ip_address(text).is_loopback
     except ValueError:
         return False
 

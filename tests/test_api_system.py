@@ -120,6 +120,42 @@ def test_api_keys_are_checked_under_a_root_path(tmp_path: Path) -> None:
         assert c.get("/api/v1/models").status_code == 401
 
 
+def test_without_keys_only_loopback_host_names_are_answered(live_server: LiveServer) -> None:
+    """DNS rebinding: a page on evil.example resolving to 127.0.0.1 sends Host: evil.example."""
+    c, port = live_server.client, live_server.base_url.rsplit(":", 1)[1]
+    for host in (
+        "evil.example",
+        f"evil.example:{port}",
+        "127.0.0.1.evil.example",
+        "localhost.x",
+        "10.0.0.1",
+        "[::2]",
+        "localhost:x",
+        "[::1]x",
+        "0.0.0.0",
+    ):
+        r = c.get("/v1/models", headers={"Host": host})
+        assert r.status_code == 403, host
+        assert r.headers["content-type"] == PROBLEM and "loopback" in r.json()["detail"]
+    assert c.get("/livez", headers={"Host": "evil.example"}).status_code == 403
+    for host in (
+        "localhost",
+        f"localhost:{port}",
+        "127.0.0.1",
+        "127.9.8.7:1",
+        "[::1]",
+        f"[::1]:{port}",
+        "LOCALHOST",
+    ):
+        assert c.get("/v1/models", headers={"Host": host}).status_code == 200, host
+
+
+def test_with_keys_any_host_name_is_answered(tmp_path: Path) -> None:
+    with run_server(server_settings_for(tmp_path, api_keys=[ROOT_KEY])) as live:
+        r = live.client.get("/v1/models", headers={"Host": "api.example", "X-API-Key": ROOT_KEY})
+        assert r.status_code == 200
+
+
 def test_without_keys_only_loopback_is_allowed() -> None:
     open_settings = get_settings()
     for host in ("127.0.0.1", "::1", "localhost", "127.0.0.2"):
