@@ -24,6 +24,7 @@ def run(args: argparse.Namespace) -> int:
     import logging
 
     import uvicorn
+    from pydantic import ValidationError
 
     from api.app import create_app
     from api.auth import check_bind
@@ -34,7 +35,13 @@ def run(args: argparse.Namespace) -> int:
         for k, v in (("host", args.host), ("port", args.port), ("data_dir", args.data_dir))
         if v is not None
     }
-    settings = get_settings(**overrides)
+    try:
+        settings = get_settings(**overrides)
+    except ValidationError as e:
+        for error in e.errors(include_url=False, include_input=False):
+            where = ".".join(str(part) for part in error["loc"]) or "settings"
+            print(f"hybrid-agent serve: invalid setting {where}: {error['msg']}", file=sys.stderr)
+        return 2
     try:
         check_bind(settings.host, settings)
     except ValueError as e:

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 PlannerKind = Literal["rules", "llm"]
+MIN_API_KEY_LENGTH = 16
 
 
 class PlannerSettings(BaseModel):
@@ -54,7 +55,10 @@ class Settings(BaseSettings):
     """Everything the service, CLI and jobs read from the environment."""
 
     model_config = SettingsConfigDict(
-        env_prefix="HYBRID_AGENT_", env_nested_delimiter="__", extra="forbid"
+        env_prefix="HYBRID_AGENT_",
+        env_nested_delimiter="__",
+        extra="forbid",
+        hide_input_in_errors=True,  # errors must not print API keys
     )
 
     data_dir: Path = Field(Path("./data"), description="SQLite file, artifacts and models.")
@@ -78,6 +82,26 @@ class Settings(BaseSettings):
     @classmethod
     def _expand(cls, v: Path) -> Path:
         return v.expanduser()
+
+    @field_validator("api_keys")
+    @classmethod
+    def _strong_keys(cls, keys: list[SecretStr]) -> list[SecretStr]:
+        # An empty or guessable key would both open the service and let `serve` bind publicly.
+        # The message never repeats a key.
+        for i, key in enumerate(keys):
+            value = key.get_secret_value()
+            if value != value.strip():
+                raise ValueError(
+                    f"API key {i + 1} of {len(keys)} starts or ends with whitespace, which no "
+                    "X-API-Key header can carry; remove it from HYBRID_AGENT_API_KEYS"
+                )
+            if len(value) < MIN_API_KEY_LENGTH:
+                raise ValueError(
+                    f"API key {i + 1} of {len(keys)} has {len(value)} characters; every key in "
+                    f"HYBRID_AGENT_API_KEYS needs at least {MIN_API_KEY_LENGTH} (make one with "
+                    "`python -c 'import secrets; print(secrets.token_urlsafe(32))'`)"
+                )
+        return keys
 
     @property
     def sqlalchemy_url(self) -> str:

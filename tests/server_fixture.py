@@ -7,7 +7,7 @@ Use the fixtures (import them into a test module: ``from server_fixture import l
 
 or the context manager, e.g. to restart on the same data directory or to pass settings::
 
-    settings = server_settings_for(tmp_path, api_keys=["k"])
+    settings = server_settings_for(tmp_path, api_keys=["a-key-of-16-chars-or-more"])
     with run_server(settings) as server:
         ...
     with run_server(settings) as server:  # same database and artifacts: a restart

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 from server_fixture import LiveServer, live_server, run_server, server_settings_for, wait_episode
 
 from api.auth import check_bind
@@ -13,6 +14,7 @@ from hybrid_agent.config import get_settings
 
 __all__ = ["live_server"]  # the fixture
 PROBLEM = "application/problem+json"
+KEY_ONE, KEY_TWO = "key-one-0123456789abcdef", "key-two-0123456789abcdef"
 
 
 def test_health_and_metrics(live_server: LiveServer) -> None:
@@ -87,7 +89,7 @@ def test_routing_errors_are_problems(live_server: LiveServer) -> None:
 
 
 def test_api_keys_guard_v1_but_not_health(tmp_path: Path) -> None:
-    settings = server_settings_for(tmp_path, api_keys=["key-one", "key-two"])
+    settings = server_settings_for(tmp_path, api_keys=[KEY_ONE, KEY_TWO])
     with run_server(settings) as live:
         c = live.client
         assert c.get("/livez").status_code == 200
@@ -96,8 +98,8 @@ def test_api_keys_guard_v1_but_not_health(tmp_path: Path) -> None:
             r = c.get("/v1/models", headers=headers)
             assert r.status_code == 401 and r.headers["content-type"] == PROBLEM
             assert "X-API-Key" in r.json()["detail"]
-        assert c.get("/v1/models", headers={"X-API-Key": "key-two"}).status_code == 200
-        r = c.post("/v1/sessions", json={"env_id": "CartPole-v1"}, headers={"X-API-Key": "key-one"})
+        assert c.get("/v1/models", headers={"X-API-Key": KEY_TWO}).status_code == 200
+        r = c.post("/v1/sessions", json={"env_id": "CartPole-v1"}, headers={"X-API-Key": KEY_ONE})
         assert r.status_code == 201
 
 
@@ -163,7 +165,29 @@ def test_without_keys_only_loopback_is_allowed() -> None:
     for host in ("0.0.0.0", "192.168.1.5", "::", "example.com"):
         with pytest.raises(ValueError, match="API keys"):
             check_bind(host, open_settings)
-    check_bind("0.0.0.0", get_settings(api_keys=["k"]))
+    check_bind("0.0.0.0", get_settings(api_keys=[KEY_ONE]))
+
+
+@pytest.mark.parametrize("keys", [[""], ["short"], ["x" * 15], [KEY_ONE, ""], [" " + KEY_ONE]])
+def test_empty_or_short_api_keys_are_refused(keys: list[str]) -> None:
+    with pytest.raises(ValidationError, match="API key") as info:
+        get_settings(api_keys=keys)
+    assert all(k not in str(info.value) for k in keys if k.strip())  # never echoed
+
+
+def test_serve_refuses_an_empty_api_key(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import uvicorn
+
+    def no_serving(*args: object, **kwargs: object) -> None:
+        raise AssertionError("serve started with an empty API key")
+
+    monkeypatch.setattr(uvicorn, "run", no_serving)
+    monkeypatch.setenv("HYBRID_AGENT_API_KEYS", '[""]')
+    assert cli_main(["serve", "--host", "0.0.0.0", "--port", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "api_keys" in err and "at least 16" in err and "secrets.token_urlsafe" in err
 
 
 def test_serve_refuses_a_public_bind_without_keys(
