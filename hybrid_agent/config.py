@@ -36,6 +36,12 @@ class PlannerSettings(BaseModel):
     temperature: float = Field(0.0, ge=0, le=2)
     seed: int | None = Field(0, description="Sent to the endpoint; part of the reply-cache key.")
     max_tokens: int = Field(1024, ge=16, le=32768, description="Completion tokens per call.")
+    max_reply_bytes: int = Field(
+        1_000_000,
+        ge=1024,
+        le=64_000_000,
+        description="Largest reply body read from the endpoint; a larger one falls back.",
+    )
     budget_calls: int | None = Field(
         None, ge=0, description="Calls allowed per planner instance; then rules answer."
     )

@@ -37,7 +37,7 @@ import uvicorn
 from pydantic import BaseModel
 from starlette.applications import Starlette
 from starlette.requests import Request
-from starlette.responses import JSONResponse, Response
+from starlette.responses import JSONResponse, Response, StreamingResponse
 from starlette.routing import Route
 
 
@@ -49,6 +49,7 @@ class Reply:
     body: dict[str, Any] | str | None = None  # dict -> JSON; str -> sent as is
     delay_s: float = 0.0  # wait before answering (for deadline tests)
     headers: dict[str, str] = field(default_factory=dict)
+    chunked: bool = False  # send a str body in 64 KiB chunks, without Content-Length
 
 
 ReplyFn = Callable[[dict[str, Any]], Reply]
@@ -161,6 +162,10 @@ class OpenAIStub:
             reply = reply(body if isinstance(body, dict) else {})
         if reply.delay_s:
             await asyncio.sleep(reply.delay_s)
+        if isinstance(reply.body, str) and reply.chunked:
+            data = reply.body.encode()
+            chunks = (data[i : i + 65536] for i in range(0, len(data), 65536))
+            return StreamingResponse(chunks, reply.status, reply.headers, "application/json")
         if isinstance(reply.body, str):
             return Response(reply.body, reply.status, reply.headers, media_type="application/json")
         return JSONResponse(reply.body, reply.status, reply.headers)

@@ -177,3 +177,25 @@ def test_invalid_llm_reply_falls_back_to_the_rules_narrative(
     assert call["fallback_reason"].startswith("invalid")
     digest = EpisodeDigest.model_validate(body["digest"])
     assert body["narrative"] == rules_analysis(digest).narrative
+
+
+NAN_ANALYSIS = (
+    '{"findings": [{"kind": "other", "summary": "s", "evidence": [{"metrics": {"m": NaN}}]}],'
+    ' "suggestions": [], "narrative": "x"}'
+)
+DEEP = "[" * 50_000 + "]" * 50_000
+
+
+@pytest.mark.parametrize("reply", [NAN_ANALYSIS, DEEP], ids=["nan", "deeply-nested"])
+def test_hostile_llm_reply_falls_back_and_the_report_stays_readable(
+    server: LiveServer, stub: OpenAIStub, episodes: dict[str, list[dict[str, Any]]], reply: str
+) -> None:
+    stub.reset()
+    stub.script(chat_reply(reply), chat_reply(reply))
+    spec = {"episode_ids": [episodes[VP][0]["id"]], "planner": {"kind": "llm"}}
+    r = server.client.post("/v1/analyses", json=spec)
+    assert r.status_code == 201, r.text
+    call = r.json()["planner_call"]
+    assert call["outcome"] == "fallback" and call["fallback_reason"].startswith("invalid")
+    got = server.client.get(f"/v1/analyses/{r.json()['id']}")
+    assert got.status_code == 200 and got.json() == r.json()

@@ -354,6 +354,90 @@ def test_non_chat_completion_body_falls_back(openai_stub: OpenAIStub) -> None:
     assert_fallback(ask_strategy(make(openai_stub)), "bad_response", RULES_STRATEGY)
 
 
+# --------------------------------------------------------------------------- hostile replies
+
+
+def _completion_text(content: str, **extra: Any) -> str:
+    body = chat_reply(content).body
+    assert isinstance(body, dict)
+    return json.dumps({**body, **extra})
+
+
+@pytest.mark.parametrize("chunked", [False, True], ids=["content-length", "chunked"])
+def test_oversized_reply_falls_back_without_being_used(
+    openai_stub: OpenAIStub, chunked: bool
+) -> None:
+    # A valid answer, padded past the limit: it must not be read whole, let alone used.
+    text = _completion_text(json.dumps(to_wire(GOOD_STRATEGY)), padding="x" * 300_000)
+    openai_stub.script(Reply(body=text, chunked=chunked))
+    planned = ask_strategy(make(openai_stub, max_reply_bytes=100_000, max_retries=0))
+    assert_fallback(planned, "bad_response: reply", RULES_STRATEGY)
+    assert "100000" in str(planned.call.fallback_reason)
+
+
+def test_reply_under_the_limit_is_used(openai_stub: OpenAIStub) -> None:
+    text = _completion_text(json.dumps(to_wire(GOOD_STRATEGY)), padding="x" * 50_000)
+    openai_stub.script(Reply(body=text, chunked=True))
+    planned = ask_strategy(make(openai_stub, max_reply_bytes=100_000))
+    assert planned.call.outcome == "ok" and planned.value == GOOD_STRATEGY
+
+
+DEEP = "[" * 50_000 + "]" * 50_000
+
+
+def test_deeply_nested_content_is_invalid_not_a_crash(openai_stub: OpenAIStub) -> None:
+    openai_stub.script(chat_reply(DEEP), chat_reply('{"horizon": ' + DEEP + "}"))
+    planned = ask_strategy(make(openai_stub))
+    assert_fallback(planned, "invalid:", RULES_STRATEGY)
+    assert len(openai_stub.requests) == 2
+
+
+def test_deeply_nested_completion_body_falls_back(openai_stub: OpenAIStub) -> None:
+    openai_stub.script(Reply(body='{"choices": ' + DEEP + "}"))
+    assert_fallback(ask_strategy(make(openai_stub)), "bad_response", RULES_STRATEGY)
+
+
+@pytest.mark.parametrize("number", ["NaN", "Infinity", "-Infinity", "1e999", "-1e999"])
+def test_non_finite_numbers_in_an_answer_are_invalid(openai_stub: OpenAIStub, number: str) -> None:
+    text = json.dumps(to_wire(GOOD_STRATEGY))
+    assert '"value": 0.8' in text
+    bad = text.replace('"value": 0.8', f'"value": {number}')
+    openai_stub.script(chat_reply(bad), chat_reply(bad))
+    assert_fallback(ask_strategy(make(openai_stub)), "invalid:", RULES_STRATEGY)
+
+
+@pytest.mark.parametrize(
+    ("capability", "data", "answer"), CAPABILITIES, ids=[c[0] for c in CAPABILITIES]
+)
+def test_every_answer_model_rejects_non_finite_numbers(
+    capability: str, data: Any, answer: BaseModel
+) -> None:
+    """Every float of every answer, nested ones and map values included, must be finite."""
+    plain = answer.model_dump(mode="json")
+    found = 0
+
+    def poison(node: Any) -> Any:
+        nonlocal found
+        if isinstance(node, dict):
+            return {k: poison(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [poison(v) for v in node]
+        if isinstance(node, float):
+            found += 1
+            return float("nan")
+        return node
+
+    bad = poison(plain)
+    assert found, f"{capability}: the example has no float to poison"
+    with pytest.raises(ValueError, match="finite"):
+        type(answer).model_validate(bad)
+    found = 0
+    bad_input = poison(data.model_dump(mode="json"))
+    if found:  # TaskInfo has no float
+        with pytest.raises(ValueError, match="finite"):
+            type(data).model_validate(bad_input)
+
+
 # --------------------------------------------------------------------------- server without schemas
 
 

@@ -10,7 +10,9 @@ One planner call goes like this (every step recorded in its :class:`PlannerCall`
 4. 429, 5xx and timeouts are retried up to ``max_retries`` times, waiting ``Retry-After``
    (seconds or an HTTP date) or a short backoff; a wait longer than ``max_retry_wait_s`` falls
    back at once. Each HTTP request has the deadline ``timeout_s``.
-5. The reply is checked: ``finish_reason == "length"`` (cut off) and content that isn't JSON,
+5. The reply body is read as a stream and refused past ``max_reply_bytes`` (or when reading it
+   takes longer than ``timeout_s`` in all). It is checked: ``finish_reason == "length"`` (cut
+   off) and content that isn't JSON (``NaN``/``Infinity`` or nesting too deep included),
    doesn't validate against the answer model, or names actions/features/skills the input
    doesn't have, are invalid; the model is asked again once with the error text, then the call
    falls back. A refusal falls back without a re-ask.
@@ -240,6 +242,9 @@ class LLMPlanner:
             except _Fallback as e:
                 value, outcome, reason = fallback(), "fallback", str(e.args[0])[:500]
                 log.info("llm planner %s fell back to rules: %s", capability, reason)
+            except Exception as e:  # a planner call must never fail its episode, job or report
+                log.exception("llm planner %s failed; answering with rules", capability)
+                value, outcome, reason = fallback(), "fallback", f"bad_response: {type(e).__name__}"
             else:
                 self._remember(key, value)
         call = PlannerCall(
@@ -305,28 +310,28 @@ class LLMPlanner:
             tally.attempts += 1
             wait: float | None = None
             try:
-                resp = self._client.post(
-                    self._url, json=self._body(name, messages, schema, json_mode)
-                )
+                body = self._body(name, messages, schema, json_mode)
+                with self._client.stream("POST", self._url, json=body) as resp:
+                    status, headers = resp.status_code, resp.headers
+                    raw = _bounded_body(resp, limit=s.max_reply_bytes, deadline_s=s.timeout_s)
             except httpx.TimeoutException:
                 reason = "timeout"
             except (httpx.HTTPError, httpx.InvalidURL) as e:  # refused, reset, bad URL
                 raise _Fallback(f"unreachable: {type(e).__name__}: {e}") from None
             else:
-                if resp.status_code == 200:
-                    reply = self._read(resp, tally)
+                if status == 200:
+                    reply = self._read(raw, tally)
                     if json_mode and self._schema_supported:
                         log.info("%s lacks json_schema support; using JSON mode", s.base_url)
                         self._schema_supported = False
                     return reply
-                if resp.status_code == 400 and not json_mode:
+                if status == 400 and not json_mode:
                     json_mode = True
                     continue
-                status = resp.status_code
                 if status != 429 and status < 500:
-                    raise _Fallback(f"http_{status}: {_error_text(resp)}")
+                    raise _Fallback(f"http_{status}: {_error_text(raw)}")
                 reason = "rate_limited" if status == 429 else f"server_error: {status}"
-                wait = retry_after_s(resp.headers.get("retry-after"))
+                wait = retry_after_s(headers.get("retry-after"))
             if retries >= s.max_retries:
                 raise _Fallback(reason)
             if wait is not None and wait > s.max_retry_wait_s:
@@ -367,13 +372,13 @@ class LLMPlanner:
             }
         return body
 
-    def _read(self, resp: httpx.Response, tally: _Tally) -> _Reply:
+    def _read(self, raw: bytes, tally: _Tally) -> _Reply:
         try:
-            data = resp.json()
+            data = _loads(raw)
             choice = data["choices"][0]
             message = choice["message"]
             content = message.get("content")
-        except (ValueError, KeyError, IndexError, TypeError, AttributeError):
+        except (ValueError, KeyError, IndexError, TypeError, AttributeError, RecursionError):
             raise _Fallback("bad_response: not a chat completion") from None
         spent = tally.add_usage(data.get("usage"))
         with self._lock:
@@ -390,15 +395,19 @@ def _parse(reply: _Reply, answer_model: type[T], check: Callable[[T], list[str]]
     if text.startswith("```"):  # some JSON-mode servers still fence their answer
         text = text.strip("`").removeprefix("json").strip()
     try:
-        data = json.loads(text)
+        data = _loads(text)
     except ValueError as e:
         raise _Invalid(f"not valid JSON ({e})") from None
+    except RecursionError:
+        raise _Invalid("not valid JSON (nested too deeply)") from None
     try:
         value = answer_model.model_validate(from_wire(data, answer_model))
     except WireError as e:
         raise _Invalid(str(e)) from None
     except ValidationError as e:
         raise _Invalid(_validation_text(e)) from None
+    except (RecursionError, ValueError, TypeError) as e:  # whatever else a hostile shape causes
+        raise _Invalid(f"unusable answer ({type(e).__name__})") from None
     problems = check(value)
     if problems:
         raise _Invalid("; ".join(problems[:10]))
@@ -413,9 +422,42 @@ def _validation_text(error: ValidationError) -> str:
     return "; ".join(lines)
 
 
-def _error_text(resp: httpx.Response) -> str:
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _loads(raw: str | bytes) -> Any:
+    """``json.loads`` without Python's extensions: ``NaN`` and ``Infinity`` are errors.
+
+    Numbers too large for a float (``1e999``) still parse, as infinity: the answer models
+    reject non-finite numbers (``allow_inf_nan=False``). Deep nesting raises RecursionError.
+    """
+    return json.loads(raw, parse_constant=_reject_constant)
+
+
+def _bounded_body(resp: httpx.Response, *, limit: int, deadline_s: float) -> bytes:
+    """The body of a streamed response, refusing more than ``limit`` bytes.
+
+    ``deadline_s`` bounds the whole read (httpx's timeout is per chunk, so a server dripping
+    bytes could otherwise hold the call for ever); past it the read counts as a timeout.
+    """
+    declared = resp.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) > limit:
+        raise _Fallback(f"bad_response: reply of {declared} bytes is over {limit}")
+    start, size, chunks = time.monotonic(), 0, []
+    for chunk in resp.iter_bytes():
+        size += len(chunk)
+        if size > limit:
+            raise _Fallback(f"bad_response: reply larger than {limit} bytes")
+        if time.monotonic() - start > deadline_s:
+            raise httpx.ReadTimeout("reply took longer than timeout_s", request=resp.request)
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _error_text(raw: bytes) -> str:
     try:
-        message = resp.json()["error"]["message"]
-    except (ValueError, KeyError, TypeError):
-        message = resp.text
+        message = _loads(raw)["error"]["message"]
+    except (ValueError, KeyError, TypeError, RecursionError):
+        message = raw[:400].decode("utf-8", errors="replace")
     return str(message)[:200]

@@ -24,7 +24,7 @@ MAX_REWARD_WEIGHT = 1000.0
 
 
 class _Answer(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------- strategy
@@ -238,7 +238,7 @@ PlanningEvent = Literal["episode_start", "periodic", "life_lost"]
 
 
 class _Input(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class PlanningContext(_Input):
