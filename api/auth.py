@@ -25,7 +25,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from api.errors import ProblemError
+from api.errors import ProblemError, document_problems
 from hybrid_agent.config import Settings
 
 API_KEY_HEADER = "X-API-Key"
@@ -95,7 +95,8 @@ class APIKeyMiddleware:
 
 
 def document_api_keys(app: FastAPI) -> None:
-    """Declare the ``X-API-Key`` scheme on every ``/v1`` operation of the OpenAPI document."""
+    """Declare the ``X-API-Key`` scheme on every ``/v1`` operation of the OpenAPI document,
+    and the problems every operation can answer with (:func:`api.errors.document_problems`)."""
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
@@ -112,6 +113,7 @@ def document_api_keys(app: FastAPI) -> None:
                 if path.startswith(PROTECTED_PREFIX):
                     for operation in operations.values():
                         operation["security"] = [{"APIKey": []}]
+            document_problems(schema, protected=lambda path: path not in OPEN_PATHS)
             app.openapi_schema = schema
         return app.openapi_schema
 

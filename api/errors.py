@@ -12,7 +12,7 @@ routes, wrong methods and unexpected exceptions are turned into problems by the 
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from http import HTTPStatus
 from typing import Any
 
@@ -60,6 +60,41 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         }
         for status in statuses
     }
+
+
+def document_problems(schema: dict[str, Any], *, protected: Callable[[str], bool]) -> None:
+    """Declare on every operation of an OpenAPI ``schema`` the problems it can answer with.
+
+    Routes declare what only they give (409, 429, 503) with :func:`problem_responses`; what
+    follows from an operation's shape is added here: 500 and 403 (a non-loopback ``Host``
+    without API keys) everywhere, 401 where ``protected(path)``, 404 under a path parameter,
+    422 wherever there is a parameter or a body, 413 wherever there is a body. FastAPI's own
+    422 entry (``HTTPValidationError``, plain JSON) is replaced: it is not what is sent. Every
+    error response is ``application/problem+json`` with the :class:`Problem` schema.
+    """
+    content = {PROBLEM_JSON: {"schema": _PROBLEM_SCHEMA}}
+    for path, operations in schema.get("paths", {}).items():
+        for operation in operations.values():
+            if not isinstance(operation, dict) or "responses" not in operation:
+                continue
+            statuses = {403, 500}
+            if protected(path):
+                statuses.add(401)
+            if "{" in path:
+                statuses.add(404)
+            if operation.get("parameters") or "requestBody" in operation:
+                statuses.add(422)
+            if "requestBody" in operation:
+                statuses.add(413)
+            responses = operation["responses"]
+            for status in statuses:
+                responses.setdefault(str(status), {"description": HTTPStatus(status).phrase})
+            for status, response in responses.items():
+                if status[:1] in ("4", "5"):
+                    response["content"] = content
+    components = schema.get("components", {}).get("schemas", {})
+    for name in ("HTTPValidationError", "ValidationError"):
+        components.pop(name, None)
 
 
 def field_error(field: str, message: str, type_: str = "value_error") -> dict[str, str]:
@@ -174,6 +209,18 @@ async def _on_problem(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     if isinstance(exc, ProblemError):
         return exc.as_response(request.url.path)
+    if exc.status_code == 400:
+        # FastAPI's answer to a body its JSON parser gave up on other than by a decode error
+        # (nesting too deep, a number too long): a 422 naming the body, like any invalid JSON.
+        message = "not parseable JSON (nested too deeply, or a number too long)"
+        return problem_response(
+            request,
+            422,
+            f"body: {message}",
+            kind="validation-error",
+            title="Request validation failed",
+            errors=[field_error("body", message, "json_invalid")],
+        )
     return problem_response(request, exc.status_code, str(exc.detail), headers=exc.headers)
 
 

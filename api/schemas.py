@@ -289,7 +289,9 @@ class ActRequest(_Request):
     observation_b64: str | None = Field(
         None, description="Raw C-order bytes in the model's dtype, base64 (for image stacks)."
     )
-    reward: float | None = Field(None, description="Reward received for the previous action.")
+    reward: float | None = Field(
+        None, allow_inf_nan=False, description="Reward received for the previous action."
+    )
     lives: int | None = Field(None, ge=0, description="Lives left (a decrease = life lost).")
     episode_start: bool = Field(False, description="This observation starts a new episode.")
 

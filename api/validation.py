@@ -18,6 +18,10 @@ from api.errors import unprocessable
 from hybrid_agent.envs import env_family
 from hybrid_agent.envs.families import register_ale
 
+# The largest offset, seq or step index a query may name: inside SQLite's (and every SQL
+# database's) 64-bit integers, so a bigger one is a 422 rather than an overflow in the driver.
+MAX_INDEX = 2**62
+
 
 @functools.cache
 def _registered(env_id: str) -> bool:

@@ -19,6 +19,7 @@ from pydantic import BaseModel, Field
 
 from api.deps import SettingsDep, StoreDep
 from api.errors import ProblemError, field_error, not_found, problem_responses
+from api.validation import MAX_INDEX
 from hybrid_agent.analysis.render_html import CSP, render_html
 from hybrid_agent.analysis.render_markdown import render_markdown
 from hybrid_agent.analysis.report import Report
@@ -132,7 +133,7 @@ def create_analysis(body: AnalysisCreate, store: StoreDep, settings: SettingsDep
 def list_analyses(
     store: StoreDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
 ) -> AnalysisList:
     """Reports, newest first."""
     rows, total = AnalysisRepository(store).find(limit=limit, offset=offset)

@@ -22,7 +22,7 @@ from api.schemas import (
     StrategyChangePublic,
     StrategyTimeline,
 )
-from api.validation import check_env_id, check_video_support
+from api.validation import MAX_INDEX, check_env_id, check_video_support
 from hybrid_agent.config import PlannerKind
 from hybrid_agent.store import EpisodeRepository, EpisodeRow, is_id
 from hybrid_agent.video import MEDIA_TYPES
@@ -99,7 +99,7 @@ def list_episodes(
     planner: PlannerKind | None = None,
     status: EpisodeStatus | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
 ) -> EpisodeList:
     """Newest first, filtered by env, model, planner and status."""
     rows, total = episodes.find(
@@ -133,8 +133,8 @@ def _floats(values: np.ndarray) -> list[float | None]:
 def get_episode_steps(
     episode_id: str,
     episodes: EpisodesDep,
-    start: Annotated[int, Query(ge=0)] = 0,
-    stop: Annotated[int | None, Query(ge=0)] = None,
+    start: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
+    stop: Annotated[int | None, Query(ge=0, le=MAX_INDEX)] = None,
 ) -> EpisodeSteps:
     """Actions, raw and shaped rewards, lives, Q statistics, hashes and feature timelines."""
     row = _succeeded(episodes, episode_id)

@@ -21,7 +21,8 @@ from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
 
 from api.deps import StoreDep
-from api.errors import ProblemError, not_found, unprocessable
+from api.errors import ProblemError, not_found, problem_responses, unprocessable
+from api.validation import MAX_INDEX
 from hybrid_agent.planner.protocol import PlannerCall
 from hybrid_agent.store import JobEventRow, JobRow
 from hybrid_agent.store.jobs import TERMINAL, JobRepository
@@ -144,7 +145,7 @@ def list_jobs(
     status: Annotated[JobStatus | None, Query(description="Only jobs in this state.")] = None,
     kind: Annotated[Literal["train", "curriculum"] | None, Query()] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
 ) -> JobList:
     repo = JobRepository(store)
     rows, total = repo.find(status=status, kind=kind, limit=limit, offset=offset)
@@ -157,7 +158,13 @@ def get_job(job_id: str, store: StoreDep) -> JobPublic:
     return _public(repo, _job(repo, job_id))
 
 
-@router.post("/{job_id}/cancel", name="cancel_job", status_code=202, response_model=JobPublic)
+@router.post(
+    "/{job_id}/cancel",
+    name="cancel_job",
+    status_code=202,
+    response_model=JobPublic,
+    responses=problem_responses(409),
+)
 def cancel_job(job_id: str, store: StoreDep, request: Request) -> JobPublic:
     """Cancel: a queued job at once; a running one stops at its next report and checkpoints."""
     repo = JobRepository(store)
@@ -216,7 +223,9 @@ async def stream_job_events(
     store: StoreDep,
     request: Request,
     last_event_id: Annotated[str | None, Header()] = None,
-    after: Annotated[int | None, Query(ge=0, description="Start after this seq.")] = None,
+    after: Annotated[
+        int | None, Query(ge=0, le=MAX_INDEX, description="Start after this seq.")
+    ] = None,
     follow: Annotated[bool, Query(description="Keep streaming until the job ends.")] = True,
 ) -> StreamingResponse:
     """Server-sent events in ``seq`` order; ``id:`` is the seq, so ``Last-Event-ID`` resumes.
@@ -226,9 +235,12 @@ async def stream_job_events(
     repo = JobRepository(store)
     await run_in_threadpool(_job, repo, job_id)
     if after is None and last_event_id is not None:
-        if not last_event_id.strip().isdigit():
-            raise unprocessable("header.last-event-id", "must be a non-negative integer (a seq)")
-        after = int(last_event_id)
+        text = last_event_id.strip()
+        if not (text.isascii() and text.isdigit() and len(text) <= 19 and int(text) <= MAX_INDEX):
+            raise unprocessable(
+                "header.last-event-id", f"must be an integer from 0 to {MAX_INDEX} (a seq)"
+            )
+        after = int(text)
 
     async def stream() -> AsyncIterator[str]:
         seq, quiet_since = after or 0, time.monotonic()
