@@ -108,6 +108,28 @@ def test_non_finite_observations_are_rejected(server: LiveServer, literal: bytes
     assert r.status_code == 422 and r.json()["errors"][0]["field"] == "body.observation_b64"
 
 
+@pytest.mark.parametrize("fast", [True, False], ids=["fast-path", "route"])
+def test_oversized_chunked_act_body_is_413(tmp_path: Any, fast: bool) -> None:
+    settings = server_settings_for(tmp_path, max_body_bytes=4096)
+    factory = functools.partial(create_app, act_fast_path=fast)
+    with run_server(settings, app_factory=factory) as live:
+        s = open_session(live.client, env_id="CartPole-v1")
+
+        def chunks() -> Iterator[bytes]:  # no Content-Length: the limit counts streamed bytes
+            yield b'{"observation": [0, 0, 0, 0], "padding": "'
+            for _ in range(10):
+                yield b"x" * 1000
+            yield b'"}'
+
+        r = live.client.post(
+            s["links"]["act"], content=chunks(), headers={"content-type": "application/json"}
+        )
+        assert r.status_code == 413 and r.headers["content-type"] == PROBLEM
+        assert "4096" in r.json()["detail"]
+        ok = live.client.post(s["links"]["act"], json={"observation": [0, 0, 0, 0]})
+        assert ok.status_code == 200
+
+
 def test_image_observations_check_dtype_and_accept_base64(server: LiveServer) -> None:
     c = server.client
     s = open_session(c, env_id="ALE/VideoPinball-v5")

@@ -238,14 +238,19 @@ class ActFastPath:
             return
         scope["route"] = self._route  # the route template, for the latency histogram
         chunks = []
-        while True:
-            message = await receive()
-            chunks.append(message.get("body", b""))
-            if not message.get("more_body", False):
-                break
         try:
+            while True:
+                # BodyLimitMiddleware's receive raises a 413 ProblemError past the limit.
+                message = await receive()
+                if message["type"] == "http.disconnect":
+                    return
+                chunks.append(message.get("body", b""))
+                if not message.get("more_body", False):
+                    break
             response = act(match.group(1), b"".join(chunks), scope["app"].state)
         except ProblemError as e:
+            if e.status_code == 413:  # the rest of the body is unread: this connection is done
+                e.headers = {**(e.headers or {}), "Connection": "close"}
             response = e.as_response(scope["path"])
         await response(scope, receive, send)
 
