@@ -82,6 +82,9 @@ class Settings(BaseSettings):
     job_backend: Literal["local", "ray"] = Field("local", description="Where training jobs run.")
     ray_address: str | None = Field(None, description="`ray.init(address=...)`; None = local.")
     max_concurrent_jobs: int = Field(1, ge=1, le=64, description="Worker processes at once.")
+    max_event_streams: int = Field(
+        64, ge=1, le=10_000, description="Job event streams (SSE) open at once; then 429."
+    )
     torch_threads: int | None = Field(None, ge=1, le=256, description="torch intra-op threads.")
 
     @field_validator("data_dir")

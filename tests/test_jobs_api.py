@@ -4,6 +4,7 @@ server-sent events, cancel conflicts, and a service restart that resumes a runni
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from hybrid_agent.store.jobs import JobRepository
 from hybrid_agent.training.curriculum import RunnerState
 from hybrid_agent.training.supervisor import SupervisorOptions
 
+PROBLEM = "application/problem+json"
 FAST = SupervisorOptions(poll_s=0.1, stale_after_s=5.0)
 SMALL = {"learning_starts": 100, "buffer_size": 5_000}
 
@@ -262,3 +264,69 @@ def test_cancel_over_http_stops_the_job(tmp_path: Path) -> None:
         assert final["event"] == "status" and final["data"]["status"] == "cancelled"
         models = c.get("/v1/models").json()["items"]
         assert all(m["source"] != "job" for m in models)  # a cancelled job registers nothing
+
+
+def _lines_until_end(client: httpx.Client, url: str, deadline_s: float = 90.0, **kw: Any) -> str:
+    """The whole stream; fails if it is still open after ``deadline_s`` (it should end at once)."""
+    start = time.monotonic()
+    out = []
+    with client.stream("GET", url, timeout=60, **kw) as r:
+        assert r.status_code == 200, r.read()
+        for line in r.iter_lines():
+            out.append(line)
+            assert time.monotonic() - start < deadline_s, f"stream still open: {out[-5:]}"
+    return "\n".join(out)
+
+
+def test_resuming_past_the_final_event_of_a_finished_job_ends_the_stream(tmp_path: Path) -> None:
+    settings = server_settings_for(tmp_path)
+    store = open_store(settings)
+    repo = JobRepository(store)
+    job = repo.create(kind="train", spec={"env_id": "CartPole-v1", "total_steps": 1000})
+    repo.request_cancel(job.id)  # queued -> cancelled at once, with its final status event
+    final = repo.events(job.id, after=0, limit=100)[-1].seq
+    store.close()
+    with run_server(settings, app_factory=fast_app) as live:
+        url = f"/v1/jobs/{job.id}/events"
+        for resume in (final, final + 5, 2**62):
+            text = _lines_until_end(live.client, url, headers={"Last-Event-ID": str(resume)})
+            assert "id: " not in text
+            assert _lines_until_end(live.client, url, params={"after": resume}) == ""
+        assert f"id: {final}" in _lines_until_end(live.client, url, params={"after": final - 1})
+
+
+def test_open_event_streams_are_capped(tmp_path: Path) -> None:
+    settings = server_settings_for(tmp_path, max_event_streams=2)
+    store = open_store(settings)
+    repo = JobRepository(store)
+    job = repo.create(kind="train", spec={"env_id": "CartPole-v1", "total_steps": 1000})
+    repo.claim(job.id)  # running, heartbeat now: "some worker" has it, so streams stay open
+    store.close()
+
+    def app(settings: Settings) -> FastAPI:
+        a = create_app(settings)
+        a.state.job_options = SupervisorOptions(poll_s=0.1, stale_after_s=3600)
+        return a
+
+    with run_server(settings, app_factory=app) as live:
+        url = f"{live.base_url}/v1/jobs/{job.id}/events"
+        with (
+            httpx.Client(timeout=60) as one,
+            httpx.Client(timeout=60) as two,
+            one.stream("GET", url) as a,
+            two.stream("GET", url) as b,
+        ):
+            assert a.status_code == b.status_code == 200
+            lines_a, lines_b = a.iter_lines(), b.iter_lines()  # kept: dropping one disconnects
+            assert next(lines_a) == next(lines_b) == "id: 1"  # both are streaming
+            with live.client.stream("GET", url) as r:
+                assert r.status_code == 429 and r.headers["content-type"] == PROBLEM
+                assert int(r.headers["retry-after"]) > 0
+                assert r.read() and r.json()["type"].endswith("too-many-streams")
+
+        # Closed streams free their slots (the server notices the disconnect on its next poll).
+        def reopened() -> int:
+            with live.client.stream("GET", url) as r:
+                return r.status_code
+
+        assert poll(reopened, lambda status: status == 200, timeout_s=60) == 200

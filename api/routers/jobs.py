@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from datetime import datetime
 from typing import Annotated, Any, Literal
@@ -19,8 +19,9 @@ from fastapi import APIRouter, FastAPI, Header, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
+from starlette.types import Receive, Scope, Send
 
-from api.deps import StoreDep
+from api.deps import SettingsDep, StoreDep
 from api.errors import ProblemError, not_found, problem_responses, unprocessable
 from api.validation import MAX_INDEX
 from hybrid_agent.planner.protocol import PlannerCall
@@ -35,6 +36,7 @@ JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 SSE_POLL_S = 0.25
 SSE_KEEPALIVE_S = 15.0
 SSE_BATCH = 500
+SSE_RETRY_AFTER_S = 5
 
 
 class JobPublic(BaseModel):
@@ -216,11 +218,12 @@ def _is_final(row: JobEventRow) -> bool:
     "/{job_id}/events",
     name="stream_job_events",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}}},
+    responses={200: {"content": {"text/event-stream": {}}}, **problem_responses(429)},
 )
 async def stream_job_events(
     job_id: str,
     store: StoreDep,
+    settings: SettingsDep,
     request: Request,
     last_event_id: Annotated[str | None, Header()] = None,
     after: Annotated[
@@ -230,10 +233,22 @@ async def stream_job_events(
 ) -> StreamingResponse:
     """Server-sent events in ``seq`` order; ``id:`` is the seq, so ``Last-Event-ID`` resumes.
 
-    The stream ends after the job's final ``status`` event (or at once with ``follow=false``).
+    The stream ends after the job's final ``status`` event (or at once with ``follow=false``),
+    and at once when resuming at or past the final event of a finished job. At most
+    ``settings.max_event_streams`` streams are open at once; beyond that the answer is 429.
     """
     repo = JobRepository(store)
     await run_in_threadpool(_job, repo, job_id)
+    state = request.app.state
+    limit = settings.max_event_streams
+    if getattr(state, "event_streams", 0) >= limit:
+        raise ProblemError(
+            429,
+            f"{limit} event streams are open, the most this service serves at once; "
+            "retry later, or poll GET /v1/jobs/{id}",
+            kind="too-many-streams",
+            headers={"Retry-After": str(SSE_RETRY_AFTER_S)},
+        )
     if after is None and last_event_id is not None:
         text = last_event_id.strip()
         if not (text.isascii() and text.isdigit() and len(text) <= 19 and int(text) <= MAX_INDEX):
@@ -244,6 +259,7 @@ async def stream_job_events(
 
     async def stream() -> AsyncIterator[str]:
         seq, quiet_since = after or 0, time.monotonic()
+        ended = False
         while True:
             rows = await run_in_threadpool(repo.events, job_id, after=seq, limit=SSE_BATCH)
             for row in rows:
@@ -254,18 +270,42 @@ async def stream_job_events(
             if rows:
                 quiet_since = time.monotonic()
                 continue
-            if not follow or await request.is_disconnected():
+            if ended or not follow or await request.is_disconnected():
                 return
+            # Nothing after `seq`: if the job has finished, its final event is at or before
+            # `seq` (a client resuming past it) and nothing more will come. The final event is
+            # written with the terminal status, so one more read gets whatever is left.
+            job = await run_in_threadpool(repo.get, job_id)
+            if job is None or job.status in TERMINAL:
+                ended = True
+                continue
             if time.monotonic() - quiet_since > SSE_KEEPALIVE_S:
                 quiet_since = time.monotonic()
                 yield ": keep-alive\n\n"
             await asyncio.sleep(SSE_POLL_S)
 
-    return StreamingResponse(
+    state.event_streams = getattr(state, "event_streams", 0) + 1
+    return _CountedStream(
         stream(),
+        on_close=lambda: setattr(state, "event_streams", state.event_streams - 1),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
     )
+
+
+class _CountedStream(StreamingResponse):
+    """A streaming response that calls ``on_close`` once it is over, however it ended (done,
+    client gone, cancelled): what keeps the count of open event streams right."""
+
+    def __init__(self, content: AsyncIterator[str], *, on_close: Callable[[], None], **kw: Any):
+        super().__init__(content, **kw)
+        self._on_close = on_close
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            self._on_close()
 
 
 @asynccontextmanager
