@@ -330,3 +330,38 @@ def test_open_event_streams_are_capped(tmp_path: Path) -> None:
                 return r.status_code
 
         assert poll(reopened, lambda status: status == 200, timeout_s=60) == 200
+
+
+def test_a_job_may_not_silently_replace_an_existing_model(tmp_path: Path) -> None:
+    from server_fixture import write_random_checkpoint
+
+    from hybrid_agent.store import ModelRegistry
+
+    settings = server_settings_for(tmp_path)
+    store = open_store(settings)
+    path = write_random_checkpoint(tmp_path / "trained", "CartPole-v1")
+    registry = ModelRegistry(store)
+    registry.register(name="cp-job", path=path, source="job", lineage={"job_id": "a" * 32})
+    # The one case allowed: a job-trained model of the same env, replacing asked for.
+    assert registry.replace_conflict("cp-job", "CartPole-v1", replace=True) is None
+    assert registry.replace_conflict("cp-job", "CartPole-v1", replace=False) is not None
+    assert (
+        registry.replace_conflict("cp-job", "CartPole-v1", replace=False, job_id="a" * 32) is None
+    )
+    assert registry.replace_conflict("new-name", "CartPole-v1", replace=False) is None
+    store.close()
+    base = {"total_steps": 1000}
+    with run_server(settings, app_factory=fast_app) as live:
+        c = live.client
+        for body in (
+            {"env_id": "CartPole-v1", "model_name": "cartpole-dqn"},  # the shipped model
+            {"env_id": "CartPole-v1", "model_name": "cartpole-dqn", "replace_model": True},
+            {"env_id": "CartPole-v1", "model_name": "cp-job"},  # not asked to replace
+            {"env_id": "Acrobot-v1", "model_name": "cp-job", "replace_model": True},  # other env
+        ):
+            r = c.post("/v1/jobs", json={**base, **body})
+            assert r.status_code == 409, (body, r.text)
+            assert r.headers["content-type"] == PROBLEM
+            assert r.json()["errors"][0]["field"] == "body.model_name"
+        assert c.get("/v1/jobs").json()["total"] == 0
+        assert c.get("/v1/models/cartpole-dqn").json()["source"] == "shipped"

@@ -22,10 +22,10 @@ from pydantic import BaseModel, Field
 from starlette.types import Receive, Scope, Send
 
 from api.deps import SettingsDep, StoreDep
-from api.errors import ProblemError, not_found, problem_responses, unprocessable
+from api.errors import ProblemError, field_error, not_found, problem_responses, unprocessable
 from api.validation import MAX_INDEX
 from hybrid_agent.planner.protocol import PlannerCall
-from hybrid_agent.store import JobEventRow, JobRow
+from hybrid_agent.store import JobEventRow, JobRow, ModelRegistry
 from hybrid_agent.store.jobs import TERMINAL, JobRepository
 from hybrid_agent.training.spec import JobSpec
 from hybrid_agent.training.supervisor import JobSupervisor, SupervisorOptions
@@ -131,14 +131,50 @@ def _wake(request: Request) -> None:
         supervisor.wake()
 
 
-@router.post("", name="create_job", status_code=202, response_model=JobPublic)
+@router.post(
+    "",
+    name="create_job",
+    status_code=202,
+    response_model=JobPublic,
+    responses=problem_responses(409),
+)
 def create_job(spec: JobSpec, store: StoreDep, request: Request, response: Response) -> JobPublic:
-    """Queue a job; it starts when a worker slot is free (``settings.max_concurrent_jobs``)."""
+    """Queue a job; it starts when a worker slot is free (``settings.max_concurrent_jobs``).
+
+    A ``model_name`` that names an existing model is a 409, unless it is a job-trained model
+    of the same env and ``replace_model`` is true; so is one that an unfinished job will
+    register.
+    """
     repo = JobRepository(store)
+    if spec.model_name is not None:
+        _check_model_name(repo, ModelRegistry(store), spec)
     row = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json"))
     _wake(request)
     response.headers["Location"] = f"/v1/jobs/{row.id}"
     return _public(repo, row)
+
+
+def _check_model_name(repo: JobRepository, registry: ModelRegistry, spec: JobSpec) -> None:
+    assert spec.model_name is not None
+    conflict = registry.replace_conflict(spec.model_name, spec.env_id, replace=spec.replace_model)
+    if conflict is None:
+        pending = [
+            job.id
+            for job in repo.with_status("queued", "running")
+            if job.spec.get("model_name") == spec.model_name
+        ]
+        if pending:
+            conflict = (
+                f"job {pending[0]!r} (not finished) will register model {spec.model_name!r}; "
+                "choose another model_name"
+            )
+    if conflict is not None:
+        raise ProblemError(
+            409,
+            conflict,
+            kind="model-exists",
+            errors=[field_error("body.model_name", conflict, "model_exists")],
+        )
 
 
 @router.get("", name="list_jobs", response_model=JobList)

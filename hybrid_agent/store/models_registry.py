@@ -100,6 +100,37 @@ class ModelRegistry:
                 registered.append(path.name)
         return registered, problems
 
+    def replace_conflict(
+        self, name: str, env_id: str, *, replace: bool, job_id: str | None = None
+    ) -> str | None:
+        """Why a job may not register its model as ``name`` (None: it may).
+
+        A new name is free. An existing one may be replaced only by a job's model for the same
+        env, and only when asked (``replace``) — or by the job that registered it (a resumed
+        job registering again). Shipped and ``models_dir`` models are never replaced: they
+        are registered from their directories again at every start.
+        """
+        row = self.get(name)
+        if row is None:
+            return None
+        if job_id is not None and row.source == "job" and row.lineage.get("job_id") == job_id:
+            return None
+        if row.source != "job":
+            return (
+                f"model {name!r} is a {row.source} model (registered from disk at every start); "
+                "choose another model_name"
+            )
+        if row.env_id != env_id:
+            return (
+                f"model {name!r} is a {row.env_id} model, not {env_id}; choose another model_name"
+            )
+        if not replace:
+            return (
+                f"model {name!r} already exists; set replace_model: true to replace it, or "
+                "choose another model_name"
+            )
+        return None
+
     def get(self, name: str) -> ModelRow | None:
         with self.store.read() as s:
             return s.scalar(select(ModelRow).where(ModelRow.name == name))

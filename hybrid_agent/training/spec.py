@@ -108,6 +108,11 @@ class JobSpec(BaseModel):
     model_name: Name | None = Field(
         None, description="Name in the model registry on success; null = `job-<id>`."
     )
+    replace_model: bool = Field(
+        False,
+        description="Replace an existing job-trained model of the same env named `model_name` "
+        "(without it, an existing name is a 409 conflict).",
+    )
     max_attempts: int = Field(
         3, ge=1, le=10, description="Attempts (first run + resumes) before the job fails."
     )

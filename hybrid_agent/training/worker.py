@@ -248,7 +248,14 @@ def _register(
 ) -> str:
     name = spec.model_name or f"job-{job_id[:12]}"
     state = result.state
-    ModelRegistry(store).register(
+    registry = ModelRegistry(store)
+    # Checked when the job was submitted too; a model of that name may have appeared since.
+    conflict = registry.replace_conflict(
+        name, spec.env_id, replace=spec.replace_model, job_id=job_id
+    )
+    if conflict is not None:
+        raise RuntimeError(f"not registered: {conflict}")
+    registry.register(
         name=name,
         path=job_dir(settings, job_id) / "model",
         source="job",
