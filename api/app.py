@@ -41,15 +41,20 @@ def _operation_id(route: APIRoute) -> str:
     return route.name
 
 
-def register_models(registry: ModelRegistry, settings: Settings) -> list[str]:
-    """Register the shipped executors and every checkpoint under ``settings.models_dir``."""
+def register_models(registry: ModelRegistry, settings: Settings) -> tuple[list[str], list[str]]:
+    """Register the shipped executors and every checkpoint under ``settings.models_dir``.
+
+    Returns the names registered and the problems of the directories skipped.
+    """
     names: list[str] = []
+    skipped: list[str] = []
     for directory, source in ((SHIPPED_MODELS_DIR, "shipped"), (settings.models_dir, "models_dir")):
         registered, problems = registry.sync_directory(directory, source=source)
         names += registered
+        skipped += problems
         for problem in problems:
             log.warning("model not registered: %s", problem)
-    return names
+    return names, skipped
 
 
 async def _expire_sessions(sessions: SessionManager, metrics: Metrics) -> None:
@@ -73,7 +78,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     if failed or removed:
         log.info("recovered: %d interrupted episodes failed, %d orphans removed", failed, removed)
     registry = ModelRegistry(store)
-    names = register_models(registry, settings)
+    names, app.state.models_skipped = register_models(registry, settings)
     log.info("executors registered: %s", ", ".join(names) or "none")
     if registry.default_for(VIDEO_PINBALL) is None:
         log.info(

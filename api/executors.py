@@ -8,6 +8,7 @@ the same env, with the same actions and observations, are added as skills by the
 
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -23,6 +24,7 @@ from hybrid_agent.executor.executor import Executor
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.store import ModelRegistry, ModelRow
 
+log = logging.getLogger(__name__)
 UNTRAINED_SEED = 0  # untrained weights are the same on every start: episodes stay comparable
 
 
@@ -55,17 +57,31 @@ class _Loaded:
 
 
 class ExecutorCache:
-    """Resolves ``(env_id, model name | None)``; loads each checkpoint once (thread-safe)."""
+    """Resolves ``(env_id, model name | None)``; loads each checkpoint once (thread-safe).
+
+    A checkpoint that can't be loaded (missing, corrupt, not fitting its metadata) is skipped
+    and reported in :attr:`broken` (and the log), never breaking the env's other models: as a
+    skill it is left out, as an env's default the next model (or an untrained executor) acts,
+    and only a request naming it is refused.
+    """
 
     def __init__(self, registry: ModelRegistry) -> None:
         self.registry = registry
         self._lock = threading.Lock()
         self._loaded: dict[tuple[str, str, float], _Loaded] = {}
+        self._broken: dict[tuple[str, str, float], str] = {}
         self._untrained: dict[str, _Loaded] = {}
+
+    @property
+    def broken(self) -> dict[str, str]:
+        """Models whose checkpoint failed to load, with the reason."""
+        with self._lock:
+            return {key[0]: reason for key, reason in self._broken.items()}
 
     def resolve(self, env_id: str, model: str | None) -> ResolvedModel:
         """The named model (``ModelError`` if unknown or for another env), or the env's default
         model, or an untrained executor when the env has no registered model."""
+        base: _Loaded | None = None
         if model is not None:
             row = self.registry.get(model)
             if row is None:
@@ -73,9 +89,22 @@ class ExecutorCache:
                 raise ModelError(f"unknown model {model!r}; registered: {known}")
             if row.env_id != env_id:
                 raise ModelError(f"model {model!r} is for {row.env_id}, not {env_id}")
+            base = self._try_load(row)
+            if base is None:
+                raise ModelError(f"model {model!r} can't be loaded: {self.broken.get(model)}")
         else:
-            row = self.registry.default_for(env_id)
-        if row is None:
+            # The default (shipped first, then newest), skipping models that don't load.
+            candidates = sorted(
+                self.registry.find(env_id=env_id),
+                key=lambda r: (r.source != "shipped", -r.updated_at.timestamp()),
+            )
+            row = None
+            for candidate in candidates:
+                base = self._try_load(candidate)
+                if base is not None:
+                    row = candidate
+                    break
+        if row is None or base is None:
             base = self._untrained_for(env_id)
             return ResolvedModel(
                 name=None,
@@ -86,12 +115,13 @@ class ExecutorCache:
                 obs_dtype=base.obs_dtype,
                 untrained=True,
             )
-        base = self._load(row)
         networks = {"default": base.network}
         for other in self.registry.find(env_id=env_id):
             if other.name == row.name:
                 continue
-            skill = self._load(other)
+            skill = self._try_load(other)
+            if skill is None:
+                continue
             if (skill.action_names, skill.obs_shape) == (base.action_names, base.obs_shape):
                 networks[other.name] = skill.network
         return ResolvedModel(
@@ -103,6 +133,21 @@ class ExecutorCache:
             obs_dtype=base.obs_dtype,
             untrained=False,
         )
+
+    def _try_load(self, row: ModelRow) -> _Loaded | None:
+        """The model's networks, or None (recorded in :attr:`broken`) if they don't load."""
+        key = (row.name, row.path, row.updated_at.timestamp())
+        with self._lock:
+            if key in self._broken:
+                return None
+        try:
+            return self._load(row)
+        except Exception as e:  # corrupt or missing files: whatever torch/safetensors raise
+            reason = f"{type(e).__name__}: {e}"[:500]
+            log.warning("model %r skipped: its checkpoint does not load: %s", row.name, reason)
+            with self._lock:
+                self._broken[key] = reason
+            return None
 
     def _load(self, row: ModelRow) -> _Loaded:
         key = (row.name, row.path, row.updated_at.timestamp())

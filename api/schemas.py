@@ -27,6 +27,9 @@ class _Request(BaseModel):
 
 class Health(BaseModel):
     status: Literal["ok"]
+    skipped_models: list[str] | None = Field(
+        None, description="Models not served (unregistrable or not loading), with the reason."
+    )
 
 
 # --------------------------------------------------------------------------- models

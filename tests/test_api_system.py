@@ -227,3 +227,63 @@ def test_shipped_cartpole_executor_serves_the_first_request(live_server: LiveSer
     e = wait_episode(c, e["id"])
     assert e["status"] == "succeeded" and e["model"] == "cartpole-dqn" and not e["untrained"]
     assert e["raw_return"] >= 475  # the shipped executor balances the pole (greedy, seed 0)
+
+
+def test_bad_checkpoints_are_skipped_and_reported_the_rest_are_served(tmp_path: Path) -> None:
+    import shutil
+
+    from server_fixture import write_random_checkpoint
+
+    from hybrid_agent.store import ModelRegistry, open_store
+
+    settings = server_settings_for(tmp_path)
+    models = settings.models_dir
+    write_random_checkpoint(models / "cp-good", "CartPole-v1", seed=1)
+    # Registered (the files are there) but the weights are garbage: fails when loaded.
+    write_random_checkpoint(models / "cp-corrupt", "CartPole-v1", seed=2)
+    (models / "cp-corrupt" / "model.safetensors").write_bytes(b"\x00not safetensors" * 10)
+    # Never registrable: broken metadata of every kind.
+    for name, meta in {
+        "bad-json": "{",
+        "deep": "[" * 100_000,
+        "metrics-list": '{"env_id": "CartPole-v1", "metrics": [1]}',
+        "nan": '{"env_id": "CartPole-v1", "metrics": {"x": NaN}}',
+        "binary": "\udcff",
+    }.items():
+        write_random_checkpoint(models / name, "CartPole-v1")
+        (models / name / "meta.json").write_bytes(meta.encode("utf-8", "surrogateescape"))
+    # Registered by an earlier run, its directory deleted since.
+    store = open_store(settings)
+    gone = write_random_checkpoint(tmp_path / "gone", "CartPole-v1", seed=3)
+    ModelRegistry(store).register(name="cp-gone", path=gone, source="job")
+    store.close()
+    shutil.rmtree(gone)
+
+    with run_server(settings) as live:
+        c = live.client
+        names = {m["name"] for m in c.get("/v1/models").json()["items"]}
+        assert {"cartpole-dqn", "cp-good", "cp-corrupt", "cp-gone"} <= names
+        assert not names & {"bad-json", "deep", "metrics-list", "nan", "binary"}
+        ready = c.get("/readyz")
+        assert ready.status_code == 200
+        skipped = ready.json()["skipped_models"]
+        for name in ("bad-json", "deep", "metrics-list", "nan", "binary"):
+            assert any(s.startswith(f"{name}: ") for s in skipped), (name, skipped)
+
+        # The env's default model still acts, with the good model as a skill.
+        session = c.post("/v1/sessions", json={"env_id": "CartPole-v1"})
+        assert session.status_code == 201, session.text
+        assert session.json()["model"] == "cartpole-dqn"
+        assert "cp-good" in session.json()["skills"]
+        assert not {"cp-corrupt", "cp-gone"} & set(session.json()["skills"])
+        e = c.post("/v1/episodes", json={"env_id": "CartPole-v1", "max_steps": 5, "seed": 0})
+        assert e.status_code == 202, e.text
+        assert wait_episode(c, e.json()["id"])["status"] == "succeeded"
+        good = c.post("/v1/sessions", json={"env_id": "CartPole-v1", "model": "cp-good"})
+        assert good.status_code == 201
+        for name in ("cp-corrupt", "cp-gone"):
+            r = c.post("/v1/sessions", json={"env_id": "CartPole-v1", "model": name})
+            assert r.status_code == 422 and "can't be loaded" in r.json()["detail"], r.text
+        skipped = c.get("/readyz").json()["skipped_models"]
+        assert any(s.startswith("cp-corrupt: ") for s in skipped)
+        assert any(s.startswith("cp-gone: ") for s in skipped)

@@ -13,7 +13,7 @@ from api.schemas import Health
 router = APIRouter(tags=["system"])
 
 
-@router.get("/livez", name="livez", response_model=Health)
+@router.get("/livez", name="livez", response_model=Health, response_model_exclude_none=True)
 async def livez() -> Health:
     """The process is up and serving HTTP."""
     return Health(status="ok")
@@ -23,10 +23,12 @@ async def livez() -> Health:
     "/readyz",
     name="readyz",
     response_model=Health,
+    response_model_exclude_none=True,
     responses={503: {"description": "Not ready (startup unfinished or database unreachable)."}},
 )
 def readyz(request: Request) -> Health:
-    """Startup finished and the database answers."""
+    """Startup finished and the database answers; ``skipped_models`` lists the models that
+    are not served (the others are)."""
     store = getattr(request.app.state, "store", None)
     if store is None or not getattr(request.app.state, "ready", False):
         raise ProblemError(503, "the service is starting up", kind="not-ready")
@@ -37,7 +39,11 @@ def readyz(request: Request) -> Health:
         raise ProblemError(
             503, f"database unreachable: {type(e).__name__}", kind="not-ready"
         ) from None
-    return Health(status="ok")
+    skipped = list(getattr(request.app.state, "models_skipped", []))
+    executors = getattr(request.app.state, "executors", None)
+    if executors is not None:
+        skipped += [f"{name}: {reason}" for name, reason in sorted(executors.broken.items())]
+    return Health(status="ok", skipped_models=skipped or None)
 
 
 @router.get("/metrics", name="metrics", response_class=Response)

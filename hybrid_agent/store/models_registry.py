@@ -21,17 +21,27 @@ from hybrid_agent.store.models import ModelRow, utcnow
 MODEL_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,128}$")
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "assets" / "models"
 SOURCES = ("shipped", "models_dir", "job")
+MAX_META_BYTES = 1_000_000
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
 
 
 def read_meta(path: Path) -> dict[str, Any]:
     """The ``meta.json`` of a checkpoint directory, as a dict (``ValueError`` if unusable)."""
     meta_file = path / "meta.json"
     try:
-        meta = json.loads(meta_file.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{meta_file}: unreadable checkpoint metadata: {e}") from e
+        if meta_file.stat().st_size > MAX_META_BYTES:
+            raise ValueError(f"larger than {MAX_META_BYTES} bytes")
+        meta = json.loads(meta_file.read_bytes(), parse_constant=_no_constant)
+    except (OSError, ValueError, RecursionError) as e:
+        reason = "nested too deeply" if isinstance(e, RecursionError) else str(e)
+        raise ValueError(f"{meta_file}: unreadable checkpoint metadata: {reason}") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("env_id"), str):
         raise ValueError(f"{meta_file}: metadata must be an object with a string `env_id`")
+    if not isinstance(meta.get("metrics") or {}, dict):
+        raise ValueError(f"{meta_file}: `metrics` must be an object")
     if not (path / "model.safetensors").is_file():
         raise ValueError(f"{path}: no model.safetensors")
     return meta
@@ -85,7 +95,8 @@ class ModelRegistry:
     def sync_directory(self, directory: Path, *, source: str) -> tuple[list[str], list[str]]:
         """Register every checkpoint directory directly under ``directory`` by its name.
 
-        Returns the names registered and the problems with directories that were skipped.
+        Returns the names registered and the problems with directories that were skipped: one
+        bad directory never keeps the others (or the service) from starting.
         """
         registered: list[str] = []
         problems: list[str] = []
@@ -94,8 +105,8 @@ class ModelRegistry:
         for path in sorted(p for p in directory.iterdir() if p.is_dir()):
             try:
                 self.register(name=path.name, path=path, source=source)
-            except ValueError as e:
-                problems.append(str(e))
+            except (ValueError, TypeError, RecursionError, OSError) as e:
+                problems.append(f"{path.name}: {e}")
             else:
                 registered.append(path.name)
         return registered, problems
