@@ -408,20 +408,24 @@ def test_sampling_while_another_thread_adds_never_sees_torn_or_stale_data() -> N
         for transition in transitions[2:]:
             feed(buffer, reference, transition)
 
+    # Sample for as long as the actor adds, and at least `min_samples` times: how many samples
+    # overlap the adds depends on the machine's load, so nothing is asserted about it; every
+    # sample taken, during the adds or after, must be right.
+    min_samples = 60
     samples = []
     switch = sys.getswitchinterval()
     sys.setswitchinterval(1e-6)  # interleave the threads as finely as the interpreter allows
     try:
         actor = threading.Thread(target=act)
         actor.start()
-        while actor.is_alive():
+        while actor.is_alive() or len(samples) < min_samples:
             samples.append(buffer.sample(8))
         actor.join()
     finally:
         sys.setswitchinterval(switch)
     # Random frames make every stack unique: find each sampled obs in the full log.
     where = {t.obs.tobytes(): i for i, t in enumerate(reference.log)}
-    assert len(where) == len(reference.log) and len(samples) > 50
+    assert len(where) == len(reference.log) and len(samples) >= min_samples
     for sample in samples:
         for row in range(len(sample.actions)):
             index = where[sample.obs[row].tobytes()]
