@@ -6,8 +6,10 @@ them with overrides (``get_settings(data_dir=tmp_path)``).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any, Literal
+from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -55,6 +57,15 @@ class PlannerSettings(BaseModel):
     cache_dir: Path | None = Field(
         None, description="Reply cache directory; default `<data_dir>/planner_cache`."
     )
+
+    def secrets(self) -> list[str]:
+        """The endpoint's key and any password in ``base_url`` (for :func:`redact`)."""
+        out = [self.api_key.get_secret_value()] if self.api_key is not None else []
+        try:
+            password = urlsplit(self.base_url).password
+        except ValueError:
+            password = None
+        return out + ([password] if password else [])
 
 
 class Settings(BaseSettings):
@@ -127,6 +138,22 @@ class Settings(BaseSettings):
     @property
     def planner_cache_dir(self) -> Path:
         return self.planner.cache_dir or self.data_dir / "planner_cache"
+
+    def secrets(self) -> list[str]:
+        """Every secret these settings hold: API keys, the planner's key and URL password."""
+        return [k.get_secret_value() for k in self.api_keys] + self.planner.secrets()
+
+
+REDACTED = "[redacted]"
+_BEARER = re.compile(r"(?i)\b(bearer\s+)[^\s\"',;]+")
+
+
+def redact(text: str, secrets: list[str]) -> str:
+    """``text`` without any of ``secrets`` (nor anything sent as a ``Bearer`` token): for error
+    text that is stored or shown, which may echo what an endpoint was sent."""
+    for secret in sorted((s for s in secrets if s), key=len, reverse=True):
+        text = text.replace(secret, REDACTED)
+    return _BEARER.sub(lambda m: m.group(1) + REDACTED, text)
 
 
 def get_settings(**overrides: Any) -> Settings:

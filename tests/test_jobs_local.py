@@ -354,3 +354,47 @@ def test_train_command_runs_a_curriculum_file_through_the_job_system(
         ]
     finally:
         store.close()
+
+
+def test_workers_get_the_planner_key_but_not_the_http_api_keys(tmp_path: Path) -> None:
+    from hybrid_agent.training.worker import settings_to_json
+
+    api_key, llm_key = "http-api-key-0123456789", "sk-llm-key-0123456789"
+    settings = get_settings(
+        data_dir=tmp_path / "data", api_keys=[api_key], planner={"api_key": llm_key}
+    )
+    sent = settings_to_json(settings)
+    assert api_key not in sent
+    assert llm_key in sent  # an LLM planner in the job needs it
+    received = Settings.model_validate_json(sent)
+    assert received.api_keys == []
+    assert received.planner.api_key is not None
+    assert received.planner.api_key.get_secret_value() == llm_key
+
+
+def test_failed_job_error_text_is_scrubbed_of_secrets(tmp_path: Path, monkeypatch: Any) -> None:
+    from hybrid_agent.training import worker
+
+    llm_key = "sk-llm-key-0123456789"
+    settings = get_settings(
+        data_dir=tmp_path / "data",
+        planner={"api_key": llm_key, "base_url": "http://user:url-password-42@127.0.0.1:1/v1"},
+    )
+    store = open_store(settings)
+    repo = JobRepository(store)
+    spec = JobSpec(env_id="CartPole-v1", total_steps=100)
+    job = repo.create(kind="train", spec=spec.model_dump(mode="json"))
+    attempt = repo.claim(job.id)
+    assert attempt is not None
+
+    def leak(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError(f"endpoint said: bad key {llm_key}; url-password-42; Bearer tok123")
+
+    monkeypatch.setattr(worker, "_run", leak)
+    assert worker.run_job(store, settings, job.id, attempt) is None
+    row = repo.get(job.id)
+    assert row is not None and row.status == "failed" and row.error is not None
+    assert "endpoint said" in row.error
+    for secret in (llm_key, "url-password-42", "tok123"):
+        assert secret not in row.error
+    store.close()

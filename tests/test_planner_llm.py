@@ -688,3 +688,21 @@ def test_planner_code_never_executes_or_unpickles_anything() -> None:
                 if any(n.split(".")[0] in banned_modules for n in names):
                     offenders.append(f"{path.name}:{node.lineno} import")
     assert offenders == []
+
+
+def test_fallback_reasons_never_carry_the_endpoint_key(openai_stub: OpenAIStub) -> None:
+    key = "sk-secret-0123456789"
+    openai_stub.script(error_reply(401, f"Incorrect API key provided: {key}."))
+    planned = ask_strategy(make(openai_stub, api_key=key))
+    assert_fallback(planned, "http_401", RULES_STRATEGY)
+    assert key not in str(planned.call.fallback_reason)
+    assert "[redacted]" in str(planned.call.fallback_reason)
+
+
+def test_unreachable_reason_never_carries_a_url_password() -> None:
+    settings = PlannerSettings(
+        kind="llm", base_url="http://user:pw-0123456789@127.0.0.1:1/v1", max_retries=0
+    )
+    planned = LLMPlanner(settings=settings).strategy(CTX)
+    assert planned.call.outcome == "fallback"
+    assert "pw-0123456789" not in str(planned.call.fallback_reason)

@@ -44,7 +44,7 @@ from typing import Any, TypeVar
 import httpx
 from pydantic import BaseModel, ValidationError
 
-from hybrid_agent.config import PlannerSettings
+from hybrid_agent.config import PlannerSettings, redact
 from hybrid_agent.planner import prompts
 from hybrid_agent.planner.cache import ReplyCache, cache_key
 from hybrid_agent.planner.checks import (
@@ -240,7 +240,8 @@ class LLMPlanner:
             try:
                 value, outcome = self._ask(answer_model, messages, schema, check, tally)
             except _Fallback as e:
-                value, outcome, reason = fallback(), "fallback", str(e.args[0])[:500]
+                value, outcome = fallback(), "fallback"
+                reason = redact(str(e.args[0]), s.secrets())[:500]
                 log.info("llm planner %s fell back to rules: %s", capability, reason)
             except Exception as e:  # a planner call must never fail its episode, job or report
                 log.exception("llm planner %s failed; answering with rules", capability)

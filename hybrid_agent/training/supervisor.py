@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass
 from typing import Protocol
 
-from hybrid_agent.config import Settings
+from hybrid_agent.config import Settings, redact
 from hybrid_agent.store import JobRow, Store
 from hybrid_agent.store.jobs import JobRepository
 from hybrid_agent.training.worker import settings_to_json
@@ -157,6 +157,7 @@ class JobSupervisor:
 
     def _lost(self, job: JobRow, reason: str) -> None:
         attempt = job.attempt
+        reason = redact(reason, self.settings.secrets())  # a Ray error may quote the task
         self.repo.add_event(job.id, "worker_lost", {"attempt": attempt, "reason": reason})
         max_attempts = int(job.spec.get("max_attempts", 1))
         if job.cancel_requested:
@@ -191,7 +192,7 @@ class JobSupervisor:
                 handle = self.backend.launch(job.id, attempt, self._settings_json)
             except Exception as e:
                 log.exception("could not launch job %s", job.id)
-                error = f"could not start a worker: {e}"
+                error = redact(f"could not start a worker: {e}", self.settings.secrets())
                 self.repo.finish(job.id, "failed", attempt=attempt, error=error)
                 continue
             self.handles[job.id] = (attempt, handle)

@@ -21,7 +21,7 @@ from typing import Any
 
 from pydantic import SecretStr
 
-from hybrid_agent.config import Settings
+from hybrid_agent.config import Settings, redact
 from hybrid_agent.planner.protocol import Planner
 from hybrid_agent.planner.schemas import Curriculum, CurriculumStage, RewardSpec
 from hybrid_agent.store import ModelRegistry, Store, open_store
@@ -42,7 +42,11 @@ def job_dir(settings: Settings, job_id: str) -> Path:
 
 
 def settings_to_json(settings: Settings) -> str:
-    """Settings for a worker, secrets included and paths absolute (a Ray worker's cwd differs)."""
+    """Settings for a worker, paths absolute (a Ray worker's cwd differs).
+
+    Only the secrets a worker uses go: the planner's (an LLM planner may answer in a job), not
+    the service's HTTP API keys (a Ray task's arguments are visible to the cluster).
+    """
 
     def plain(value: Any) -> Any:
         if isinstance(value, SecretStr):
@@ -55,7 +59,7 @@ def settings_to_json(settings: Settings) -> str:
             return [plain(v) for v in value]
         return value
 
-    data = plain(settings.model_dump())
+    data = plain(settings.model_dump(exclude={"api_keys"}))
     data["database_url"] = settings.sqlalchemy_url
     return json.dumps(data)
 
@@ -103,7 +107,9 @@ def run_job(
         return outcome
     except Exception as e:
         log.exception("job %s failed", job_id)
-        detail = "".join(traceback.format_exception_only(type(e), e)).strip()
+        detail = redact(
+            "".join(traceback.format_exception_only(type(e), e)).strip(), settings.secrets()
+        )
         repo.finish(job_id, "failed", attempt=attempt, error=detail[:MAX_ERROR_CHARS])
         return None
     finally:
