@@ -17,7 +17,7 @@ from hybrid_agent.store.models_registry import MODEL_NAME
 
 MODEL_PATTERN = MODEL_NAME.pattern
 
-EpisodeStatus = Literal["queued", "running", "succeeded", "failed"]
+EpisodeStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 PlannerMode = Literal["async", "sync"]
 
 

@@ -93,6 +93,12 @@ class Settings(BaseSettings):
     job_backend: Literal["local", "ray"] = Field("local", description="Where training jobs run.")
     ray_address: str | None = Field(None, description="`ray.init(address=...)`; None = local.")
     max_concurrent_jobs: int = Field(1, ge=1, le=64, description="Worker processes at once.")
+    max_queued_episodes: int = Field(
+        64, ge=1, le=100_000, description="Episodes queued or running at once; then 429."
+    )
+    max_queued_jobs: int = Field(
+        100, ge=1, le=100_000, description="Jobs waiting for a worker at once; then 429."
+    )
     max_event_streams: int = Field(
         64, ge=1, le=10_000, description="Job event streams (SSE) open at once; then 429."
     )

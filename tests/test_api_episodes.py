@@ -225,3 +225,47 @@ def test_slow_llm_endpoint_does_not_hold_up_steps(tmp_path: Path, openai_stub: O
         for k in calls
         if k["backend"] == "llm"
     )
+
+
+def test_episode_queue_is_capped_and_episodes_can_be_cancelled(tmp_path: Path) -> None:
+    import functools
+
+    from server_fixture import poll
+
+    from api.app import create_app
+
+    settings = server_settings_for(tmp_path, max_queued_episodes=2)
+    factory = functools.partial(create_app, episode_workers=1)
+    long = {"env_id": "ALE/VideoPinball-v5", "max_steps": 200_000, "seed": 0}
+    with run_server(settings, app_factory=factory) as live:
+        c = live.client
+
+        def status(episode_id: str) -> str:
+            return str(c.get(f"/v1/episodes/{episode_id}").json()["status"])
+
+        running = c.post("/v1/episodes", json=long).json()
+        poll(lambda: status(running["id"]), lambda s: s == "running")
+        queued = c.post("/v1/episodes", json=long).json()  # one worker: this one waits
+        assert status(queued["id"]) == "queued"
+        full = c.post("/v1/episodes", json={"env_id": "CartPole-v1", "max_steps": 5})
+        assert full.status_code == 429 and full.headers["content-type"] == PROBLEM
+        assert int(full.headers["retry-after"]) > 0
+        assert full.json()["type"].endswith("too-many-episodes")
+
+        r = c.post(f"/v1/episodes/{queued['id']}/cancel")  # queued: cancelled at once
+        assert r.status_code == 202 and r.json()["status"] == "cancelled"
+        r = c.post(f"/v1/episodes/{running['id']}/cancel")  # running: stops at its next step
+        assert r.status_code == 202
+        poll(lambda: status(running["id"]), lambda s: s == "cancelled")
+        again = c.post(f"/v1/episodes/{running['id']}/cancel")
+        assert again.status_code == 409 and again.headers["content-type"] == PROBLEM
+        assert c.post("/v1/episodes/" + "f" * 32 + "/cancel").status_code == 404
+        listed = c.get("/v1/episodes", params={"status": "cancelled"}).json()
+        assert listed["total"] == 2
+
+        # Room again: a new episode is accepted and runs.
+        ok = c.post("/v1/episodes", json={"env_id": "CartPole-v1", "max_steps": 5, "seed": 0})
+        assert ok.status_code == 202, ok.text
+        assert wait_episode(c, ok.json()["id"])["status"] == "succeeded"
+        done = c.post(f"/v1/episodes/{ok.json()['id']}/cancel")
+        assert done.status_code == 409

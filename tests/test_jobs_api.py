@@ -365,3 +365,59 @@ def test_a_job_may_not_silently_replace_an_existing_model(tmp_path: Path) -> Non
             assert r.json()["errors"][0]["field"] == "body.model_name"
         assert c.get("/v1/jobs").json()["total"] == 0
         assert c.get("/v1/models/cartpole-dqn").json()["source"] == "shipped"
+
+
+def test_job_queue_is_capped_and_record_and_planner_calls_are_paged(tmp_path: Path) -> None:
+    from hybrid_agent.planner.protocol import PlannerCall
+
+    settings = server_settings_for(tmp_path, max_queued_jobs=1, max_concurrent_jobs=1)
+    store = open_store(settings)
+    repo = JobRepository(store)
+    spec = {"env_id": "CartPole-v1", "total_steps": 1000}
+    running = repo.create(kind="train", spec=spec)
+    repo.claim(running.id)  # "some worker" runs it (fresh heartbeat): the one slot is taken
+    for step in range(25):
+        repo.add_event(running.id, "metric", {"step": step, "attempt": 1, "loss": 0.5})
+    for step in range(7):
+        repo.add_planner_call(
+            running.id,
+            PlannerCall(
+                capability="strategy", backend="rules", latency_ms=1.0, requested_at_step=step
+            ),
+        )
+    repo.create(kind="train", spec=spec)  # waits for the slot
+    store.close()
+
+    def app(settings: Settings) -> FastAPI:
+        a = create_app(settings)
+        a.state.job_options = SupervisorOptions(poll_s=0.1, stale_after_s=3600)
+        return a
+
+    with run_server(settings, app_factory=app) as live:
+        c = live.client
+        r = c.post("/v1/jobs", json=spec)
+        assert r.status_code == 429 and r.headers["content-type"] == PROBLEM
+        assert int(r.headers["retry-after"]) > 0
+        assert c.get("/v1/jobs").json()["total"] == 2
+
+        steps: list[int] = []
+        after: int | None = 0
+        pages = 0
+        while after is not None:
+            page = c.get(f"/v1/jobs/{running.id}/record", params={"after": after, "limit": 10})
+            assert page.status_code == 200, page.text
+            body = page.json()
+            assert len(body["metrics"]) <= 10
+            steps += [m["data"]["step"] for m in body["metrics"]]
+            after, pages = body["next_after"], pages + 1
+        assert steps == list(range(25)) and pages == 3
+        assert c.get(f"/v1/jobs/{running.id}/record", params={"limit": 0}).status_code == 422
+
+        calls: list[int] = []
+        for offset in range(0, 9, 3):
+            page = c.get(
+                f"/v1/jobs/{running.id}/planner-calls", params={"limit": 3, "offset": offset}
+            ).json()
+            assert page["total"] == 7 and len(page["items"]) <= 3
+            calls += [call["requested_at_step"] for call in page["items"]]
+        assert calls == list(range(7))

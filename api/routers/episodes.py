@@ -12,6 +12,7 @@ from fastapi.responses import FileResponse
 from api.deps import EpisodesDep, ExecutorsDep, RunnerDep
 from api.errors import ProblemError, not_found, problem_responses, unprocessable
 from api.executors import ModelError
+from api.runner import NotRunHereError
 from api.schemas import (
     EpisodeCreate,
     EpisodeList,
@@ -28,6 +29,7 @@ from hybrid_agent.store import EpisodeRepository, EpisodeRow, is_id
 from hybrid_agent.video import MEDIA_TYPES
 
 router = APIRouter(prefix="/v1/episodes", tags=["episodes"])
+RETRY_AFTER_S = "5"
 
 
 def _row(episodes: EpisodeRepository, episode_id: str) -> EpisodeRow:
@@ -53,7 +55,7 @@ def _succeeded(episodes: EpisodeRepository, episode_id: str) -> EpisodeRow:
     name="create_episode",
     status_code=202,
     response_model=EpisodePublic,
-    responses=problem_responses(422),
+    responses=problem_responses(422, 429),
 )
 def create_episode(
     body: EpisodeCreate,
@@ -72,6 +74,14 @@ def create_episode(
         raise unprocessable("body.model", str(e), "unknown_model") from None
     seed = body.seed if body.seed is not None else secrets.randbelow(2**31)
     planner = body.planner
+    if runner.full():
+        raise ProblemError(
+            429,
+            f"{runner.max_unfinished} episodes are queued or running, the most this service "
+            "accepts; retry later",
+            kind="too-many-episodes",
+            headers={"Retry-After": RETRY_AFTER_S},
+        )
     row = episodes.create(
         owner=runner.owner,
         env_id=body.env_id,
@@ -89,6 +99,28 @@ def create_episode(
     runner.submit(row.id, body, seed)
     response.headers["Location"] = f"/v1/episodes/{row.id}"
     return EpisodePublic.from_row(row)
+
+
+@router.post(
+    "/{episode_id}/cancel",
+    name="cancel_episode",
+    status_code=202,
+    response_model=EpisodePublic,
+    responses=problem_responses(404, 409),
+)
+def cancel_episode(episode_id: str, episodes: EpisodesDep, runner: RunnerDep) -> EpisodePublic:
+    """Cancel: a queued episode at once; a running one stops at its next step (nothing of it
+    is kept). Poll ``links.self`` until it is ``cancelled``."""
+    row = _row(episodes, episode_id)
+    if row.status not in ("queued", "running"):
+        raise ProblemError(409, f"episode {episode_id} is already {row.status}", kind="conflict")
+    try:
+        runner.cancel(episode_id)
+    except NotRunHereError:
+        raise ProblemError(
+            409, f"episode {episode_id} is not run by this service instance", kind="conflict"
+        ) from None
+    return EpisodePublic.from_row(_row(episodes, episode_id))
 
 
 @router.get("", name="list_episodes", response_model=EpisodeList)

@@ -24,6 +24,7 @@ from starlette.types import Receive, Scope, Send
 from api.deps import SettingsDep, StoreDep
 from api.errors import ProblemError, field_error, not_found, problem_responses, unprocessable
 from api.validation import MAX_INDEX
+from hybrid_agent.config import Settings
 from hybrid_agent.planner.protocol import PlannerCall
 from hybrid_agent.store import JobEventRow, JobRow, ModelRegistry
 from hybrid_agent.store.jobs import TERMINAL, JobRepository
@@ -37,6 +38,8 @@ SSE_POLL_S = 0.25
 SSE_KEEPALIVE_S = 15.0
 SSE_BATCH = 500
 SSE_RETRY_AFTER_S = 5
+JOB_RETRY_AFTER_S = 30
+PAGE_DEFAULT, PAGE_MAX = 1000, 10_000
 
 
 class JobPublic(BaseModel):
@@ -89,10 +92,16 @@ class JobRecord(BaseModel):
     transitions: list[JobEvent]
     stages: list[JobEvent]
     analyses: list[JobEvent]
+    next_after: int | None = Field(
+        description="More of the record follows: pass this as `after` for the next page."
+    )
 
 
 class PlannerCallList(BaseModel):
     items: list[PlannerCall]
+    total: int
+    limit: int
+    offset: int
 
 
 def _public(repo: JobRepository, row: JobRow) -> JobPublic:
@@ -136,7 +145,7 @@ def _wake(request: Request) -> None:
     name="create_job",
     status_code=202,
     response_model=JobPublic,
-    responses=problem_responses(409),
+    responses=problem_responses(409, 429),
 )
 def create_job(spec: JobSpec, store: StoreDep, request: Request, response: Response) -> JobPublic:
     """Queue a job; it starts when a worker slot is free (``settings.max_concurrent_jobs``).
@@ -146,6 +155,15 @@ def create_job(spec: JobSpec, store: StoreDep, request: Request, response: Respo
     register.
     """
     repo = JobRepository(store)
+    settings: Settings = request.app.state.settings
+    _, queued = repo.find(status="queued", limit=1, offset=0)
+    if queued >= settings.max_queued_jobs:
+        raise ProblemError(
+            429,
+            f"{queued} jobs are waiting for a worker, the most this service accepts; retry later",
+            kind="too-many-jobs",
+            headers={"Retry-After": str(JOB_RETRY_AFTER_S)},
+        )
     if spec.model_name is not None:
         _check_model_name(repo, ModelRegistry(store), spec)
     row = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json"))
@@ -216,10 +234,18 @@ def cancel_job(job_id: str, store: StoreDep, request: Request) -> JobPublic:
 
 
 @router.get("/{job_id}/record", name="get_job_record", response_model=JobRecord)
-def get_job_record(job_id: str, store: StoreDep) -> JobRecord:
+def get_job_record(
+    job_id: str,
+    store: StoreDep,
+    after: Annotated[int, Query(ge=0, le=MAX_INDEX, description="Events after this seq.")] = 0,
+    limit: Annotated[int, Query(ge=1, le=PAGE_MAX, description="Events per page.")] = PAGE_DEFAULT,
+) -> JobRecord:
+    """The record in pages of ``limit`` events (in seq order); ``next_after`` pages on."""
     repo = JobRepository(store)
     _job(repo, job_id)
-    rows = repo.record(job_id)
+    rows = repo.record(job_id, after=after, limit=limit + 1)
+    more = len(rows) > limit
+    rows = rows[:limit]
 
     def of(type: str) -> list[JobEvent]:
         return [JobEvent.from_row(r) for r in rows if r.type == type]
@@ -229,16 +255,24 @@ def get_job_record(job_id: str, store: StoreDep) -> JobRecord:
         transitions=of("stage_transition"),
         stages=of("stage_started"),
         analyses=of("stage_analysis"),
+        next_after=rows[-1].seq if more else None,
     )
 
 
 @router.get(
     "/{job_id}/planner-calls", name="list_job_planner_calls", response_model=PlannerCallList
 )
-def list_job_planner_calls(job_id: str, store: StoreDep) -> PlannerCallList:
+def list_job_planner_calls(
+    job_id: str,
+    store: StoreDep,
+    limit: Annotated[int, Query(ge=1, le=PAGE_MAX)] = PAGE_DEFAULT,
+    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
+) -> PlannerCallList:
+    """The job's planner calls in order, in pages."""
     repo = JobRepository(store)
     _job(repo, job_id)
-    return PlannerCallList(items=repo.planner_calls(job_id))
+    items, total = repo.planner_calls_page(job_id, limit=limit, offset=offset)
+    return PlannerCallList(items=items, total=total, limit=limit, offset=offset)
 
 
 def _sse(row: JobEventRow) -> str:

@@ -113,6 +113,16 @@ class EpisodeRepository:
                 .values(status="running", started_at=utcnow())
             )
 
+    def cancel(self, episode_id: str) -> bool:
+        """``queued``/``running`` -> ``cancelled``; False if it had already finished."""
+        with self.store.begin() as s:
+            result = s.execute(
+                update(EpisodeRow)
+                .where(EpisodeRow.id == episode_id, EpisodeRow.status.in_(("queued", "running")))
+                .values(status="cancelled", error="cancelled", finished_at=utcnow())
+            )
+            return bool(result.rowcount)  # type: ignore[attr-defined]
+
     def fail(self, episode_id: str, error: str) -> None:
         with self.store.begin() as s:
             s.execute(

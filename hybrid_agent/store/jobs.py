@@ -206,16 +206,24 @@ class JobRepository:
         with self.store.read() as s:
             return list(s.scalars(query).all())
 
-    def record(self, job_id: str, types: Iterable[str] = RECORD_TYPES) -> list[JobEventRow]:
-        """The job's record: events of ``types``, minus those a later attempt re-ran.
+    def record(
+        self,
+        job_id: str,
+        types: Iterable[str] = RECORD_TYPES,
+        *,
+        after: int = 0,
+        limit: int | None = None,
+    ) -> list[JobEventRow]:
+        """The job's record: events of ``types``, minus those a later attempt re-ran; with
+        ``after``/``limit``, the first ``limit`` such events after seq ``after``.
 
         An event written by attempt *a* at step *s* is superseded when some attempt after *a*
         resumed from a checkpoint before *s* (``resumed.from_step < s``).
         """
         wanted = set(types)
-        rows = self.events(job_id, types=wanted | {"resumed"})
         resumes = [
-            (int(r.data["attempt"]), int(r.data["from_step"])) for r in rows if r.type == "resumed"
+            (int(r.data["attempt"]), int(r.data["from_step"]))
+            for r in self.events(job_id, types=("resumed",))
         ]
 
         def current(row: JobEventRow) -> bool:
@@ -224,7 +232,13 @@ class JobRepository:
                 return True
             return not any(a > attempt and from_step < step for a, from_step in resumes)
 
-        return [r for r in rows if r.type in wanted and current(r)]
+        out: list[JobEventRow] = []
+        while True:
+            rows = self.events(job_id, after=after, types=wanted, limit=limit)
+            out += [r for r in rows if current(r)]
+            if limit is None or len(out) >= limit or len(rows) < limit:
+                return out[:limit]
+            after = rows[-1].seq  # some were superseded: read on
 
     # ------------------------------------------------------------------ planner calls
 
@@ -236,6 +250,22 @@ class JobRepository:
             row = planner_call_row(call, (last or 0) + 1)
             row.job_id = job_id
             s.add(row)
+
+    def planner_calls_page(
+        self, job_id: str, *, limit: int, offset: int
+    ) -> tuple[list[PlannerCall], int]:
+        """``limit`` planner calls from ``offset`` in order, and how many there are."""
+        where = PlannerCallRow.job_id == job_id
+        with self.store.read() as s:
+            total = s.scalar(select(func.count()).select_from(PlannerCallRow).where(where))
+            rows = s.scalars(
+                select(PlannerCallRow)
+                .where(where)
+                .order_by(PlannerCallRow.seq)
+                .limit(limit)
+                .offset(offset)
+            ).all()
+        return [planner_call_from_row(r) for r in rows], int(total or 0)
 
     def planner_calls(self, job_id: str) -> list[PlannerCall]:
         query = select(PlannerCallRow).where(PlannerCallRow.job_id == job_id)

@@ -29,7 +29,7 @@ from sqlalchemy import (
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-EPISODE_STATUSES = ("queued", "running", "succeeded", "failed")
+EPISODE_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
 
 
