@@ -26,6 +26,8 @@ from hybrid_agent.planner.rules import RulesPlanner
 from hybrid_agent.planner.schemas import PlanningContext, PlanningEvent, Strategy
 from hybrid_agent.store.models import new_id
 
+MAX_HISTORY = 64  # strategy changes and planner calls a session keeps (it stores none)
+
 
 class SessionLimitError(RuntimeError):
     """Too many open sessions."""
@@ -190,6 +192,7 @@ class Session:
             strategy = self.planning.before_step(self.step_count, self._context)
             if self.planning.strategies:
                 source = self.planning.strategies[-1].source
+            _trim(self.planning)
         result = self.agent.executor.act(obs, strategy, explore=self.agent.explore)
         decision = ActOutcome(result, self.step_count, strategy, source)
         self.step_count += 1
@@ -202,6 +205,17 @@ class Session:
         for history in (self._actions, self._rewards):
             if len(history) > keep:
                 del history[: len(history) - keep // 2]
+
+
+def _trim(planning: Planning) -> None:
+    """A session may last for ever: keep only recent strategy changes and planner calls (no
+    one reads the older ones), and forget late answers that already arrived."""
+    for history in (planning.strategies, planning.calls):
+        if len(history) > 2 * MAX_HISTORY:
+            del history[: len(history) - MAX_HISTORY]
+    abandoned = planning._abandoned
+    if len(abandoned) > 2 * MAX_HISTORY:
+        planning._abandoned = [f for f in abandoned if not f.done()][-MAX_HISTORY:]
 
 
 class SessionManager:

@@ -298,3 +298,68 @@ def test_fast_path_answers_like_the_fastapi_route(tmp_path: Any) -> None:
             a[2].pop("instance"), b[2].pop("instance")  # session ids differ between runs
         assert a == b
     assert [a[0] for a in fast] == [200, 422, 422, 422, 404]
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["fast-path", "route"])
+@pytest.mark.parametrize("client_env", [True, False], ids=["act", "step"])
+def test_a_waiting_llm_planner_does_not_block_the_event_loop(
+    tmp_path: Any, fast: bool, client_env: bool
+) -> None:
+    """A sync-mode LLM planner waits on HTTP; other requests must be answered meanwhile."""
+    from openai_stub import OpenAIStub, Reply, chat_reply
+
+    from hybrid_agent.config import PlannerSettings
+
+    release = threading.Event()
+    asked = threading.Event()
+
+    def held(body: dict[str, Any]) -> Reply:  # answers once the test says so
+        asked.set()
+        release.wait(60)
+        return chat_reply({"horizon": 5, "rationale": "ok"})
+
+    with OpenAIStub() as stub:
+        stub.default = held
+        planner = PlannerSettings(base_url=stub.base_url, timeout_s=90, max_retries=0)
+        settings = server_settings_for(tmp_path, planner=planner)
+        factory = functools.partial(create_app, act_fast_path=fast)
+        with run_server(settings, app_factory=factory) as live:
+            c = live.client
+            s = open_session(
+                c,
+                env_id="CartPole-v1",
+                client_env=client_env,
+                planner={"kind": "llm", "mode": "sync", "deadline_s": 60},
+            )
+            url = s["links"]["act"] if client_env else s["links"]["step"]
+            body = {"observation": [0, 0, 0, 0]} if client_env else {}
+            result: dict[str, Any] = {}
+            worker = threading.Thread(
+                target=lambda: result.update(r=c.post(url, json=body, timeout=120))
+            )
+            worker.start()
+            try:
+                assert asked.wait(60), "the planner was never asked"
+                # The act waits for the planner; the service must still answer.
+                with httpx.Client(base_url=live.base_url, timeout=30) as other:
+                    assert other.get("/livez").status_code == 200
+                    assert other.get(f"/v1/sessions/{s['id']}").status_code == 200
+            finally:
+                release.set()
+                worker.join(120)
+            assert result["r"].status_code == 200, result["r"].text
+
+
+def test_session_planning_history_stays_bounded(server: LiveServer) -> None:
+    from api.session_manager import MAX_HISTORY
+
+    c = server.client
+    s = open_session(
+        c, env_id="CartPole-v1", planner={"kind": "rules", "mode": "sync", "every_n": 1}
+    )
+    for _ in range(3 * MAX_HISTORY):
+        assert c.post(s["links"]["act"], json={"observation": [0, 0, 0, 0]}).status_code == 200
+    session = server.app.state.sessions.get(s["id"])
+    assert session.planning is not None
+    assert len(session.planning.calls) <= 2 * MAX_HISTORY
+    assert len(session.planning.strategies) <= 2 * MAX_HISTORY

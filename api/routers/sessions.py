@@ -2,7 +2,8 @@
 
 The act path is the latency-critical one: it runs on the event loop (an MLP forward pass is
 tens of microseconds; a thread hop would cost more), writes nothing to the database, and
-answers with pre-serialised JSON.
+answers with pre-serialised JSON. Sessions with the LLM planner are the exception: a planner
+call may wait on HTTP (``sync`` mode), so their act and step run in the thread pool.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import time
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -44,6 +46,7 @@ from api.session_manager import (
     Session,
     SessionLimitError,
     SessionManager,
+    StepOutcome,
 )
 from api.validation import check_env_id, parse_observation
 from hybrid_agent.planner import make_planner
@@ -213,7 +216,21 @@ async def act_session(session_id: SessionId, request: Request) -> Response:
     Served by :class:`ActFastPath` in the app; this route documents it and serves it when the
     app is built without the fast path.
     """
-    return act(session_id, await request.body(), request.app.state)
+    return await act_off_loop_if_needed(session_id, await request.body(), request.app.state)
+
+
+def _blocks(state: Any, session_id: str) -> bool:
+    """Whether this session's decisions may wait on I/O: its planner is the LLM's."""
+    try:
+        return bool(state.sessions.get(session_id).planner_kind == "llm")
+    except KeyError:
+        return False
+
+
+async def act_off_loop_if_needed(session_id: str, raw_body: bytes, state: Any) -> Response:
+    if _blocks(state, session_id):
+        return await run_in_threadpool(act, session_id, raw_body, state)
+    return act(session_id, raw_body, state)
 
 
 class ActFastPath:
@@ -247,7 +264,9 @@ class ActFastPath:
                 chunks.append(message.get("body", b""))
                 if not message.get("more_body", False):
                     break
-            response = act(match.group(1), b"".join(chunks), scope["app"].state)
+            response = await act_off_loop_if_needed(
+                match.group(1), b"".join(chunks), scope["app"].state
+            )
         except ProblemError as e:
             if e.status_code == 413:  # the rest of the body is unread: this connection is done
                 e.headers = {**(e.headers or {}), "Connection": "close"}
@@ -279,8 +298,10 @@ async def step_session(
         raise unprocessable("body.action", f"must be < {n_actions} (the env's actions)")
     start = time.perf_counter()
     try:
-        with session.lock:
-            outcome = session.step(body.action)
+        if session.planner_kind == "llm":  # may wait on HTTP: not on the event loop
+            outcome = await run_in_threadpool(_locked_step, session, body.action)
+        else:
+            outcome = _locked_step(session, body.action)
     except EpisodeOverError as e:
         raise ProblemError(409, str(e), kind="episode-over") from None
     metrics.act_latency.labels(session.model.name or "untrained").observe(
@@ -301,6 +322,11 @@ async def step_session(
         observation=outcome.observation.tolist() if body.include_observation else None,
     )
     return Response(result.model_dump_json(), media_type=JSON)
+
+
+def _locked_step(session: Session, action: int | None) -> StepOutcome:
+    with session.lock:
+        return session.step(action)
 
 
 @router.post(
