@@ -18,7 +18,7 @@ from hybrid_agent.store.models_registry import MODEL_NAME
 
 MODEL_PATTERN = MODEL_NAME.pattern
 
-EpisodeStatus = Literal["queued", "running", "succeeded", "failed"]
+EpisodeStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 PlannerMode = Literal["async", "sync"]
 
 
@@ -28,6 +28,9 @@ class _Request(BaseModel):
 
 class Health(BaseModel):
     status: Literal["ok"]
+    skipped_models: list[str] | None = Field(
+        None, description="Models not served (unregistrable or not loading), with the reason."
+    )
 
 
 # --------------------------------------------------------------------------- models
@@ -294,7 +297,9 @@ class ActRequest(_Request):
     observation_b64: str | None = Field(
         None, description="Raw C-order bytes in the model's dtype, base64 (for image stacks)."
     )
-    reward: float | None = Field(None, description="Reward received for the previous action.")
+    reward: float | None = Field(
+        None, allow_inf_nan=False, description="Reward received for the previous action."
+    )
     lives: int | None = Field(None, ge=0, description="Lives left (a decrease = life lost).")
     episode_start: bool = Field(False, description="This observation starts a new episode.")
     features: dict[Name, Annotated[float, Field(allow_inf_nan=False)]] | None = Field(

@@ -6,13 +6,16 @@ them with overrides (``get_settings(data_dir=tmp_path)``).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any, Literal
+from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 PlannerKind = Literal["rules", "llm"]
+MIN_API_KEY_LENGTH = 16
 
 
 class PlannerSettings(BaseModel):
@@ -35,6 +38,12 @@ class PlannerSettings(BaseModel):
     temperature: float = Field(0.0, ge=0, le=2)
     seed: int | None = Field(0, description="Sent to the endpoint; part of the reply-cache key.")
     max_tokens: int = Field(1024, ge=16, le=32768, description="Completion tokens per call.")
+    max_reply_bytes: int = Field(
+        1_000_000,
+        ge=1024,
+        le=64_000_000,
+        description="Largest reply body read from the endpoint; a larger one falls back.",
+    )
     budget_calls: int | None = Field(
         None, ge=0, description="Calls allowed per planner instance; then rules answer."
     )
@@ -49,12 +58,24 @@ class PlannerSettings(BaseModel):
         None, description="Reply cache directory; default `<data_dir>/planner_cache`."
     )
 
+    def secrets(self) -> list[str]:
+        """The endpoint's key and any password in ``base_url`` (for :func:`redact`)."""
+        out = [self.api_key.get_secret_value()] if self.api_key is not None else []
+        try:
+            password = urlsplit(self.base_url).password
+        except ValueError:
+            password = None
+        return out + ([password] if password else [])
+
 
 class Settings(BaseSettings):
     """Everything the service, CLI and jobs read from the environment."""
 
     model_config = SettingsConfigDict(
-        env_prefix="HYBRID_AGENT_", env_nested_delimiter="__", extra="forbid"
+        env_prefix="HYBRID_AGENT_",
+        env_nested_delimiter="__",
+        extra="forbid",
+        hide_input_in_errors=True,  # errors must not print API keys
     )
 
     data_dir: Path = Field(Path("./data"), description="SQLite file, artifacts and models.")
@@ -72,12 +93,41 @@ class Settings(BaseSettings):
     job_backend: Literal["local", "ray"] = Field("local", description="Where training jobs run.")
     ray_address: str | None = Field(None, description="`ray.init(address=...)`; None = local.")
     max_concurrent_jobs: int = Field(1, ge=1, le=64, description="Worker processes at once.")
+    max_queued_episodes: int = Field(
+        64, ge=1, le=100_000, description="Episodes queued or running at once; then 429."
+    )
+    max_queued_jobs: int = Field(
+        100, ge=1, le=100_000, description="Jobs waiting for a worker at once; then 429."
+    )
+    max_event_streams: int = Field(
+        64, ge=1, le=10_000, description="Job event streams (SSE) open at once; then 429."
+    )
     torch_threads: int | None = Field(None, ge=1, le=256, description="torch intra-op threads.")
 
     @field_validator("data_dir")
     @classmethod
     def _expand(cls, v: Path) -> Path:
         return v.expanduser()
+
+    @field_validator("api_keys")
+    @classmethod
+    def _strong_keys(cls, keys: list[SecretStr]) -> list[SecretStr]:
+        # An empty or guessable key would both open the service and let `serve` bind publicly.
+        # The message never repeats a key.
+        for i, key in enumerate(keys):
+            value = key.get_secret_value()
+            if value != value.strip():
+                raise ValueError(
+                    f"API key {i + 1} of {len(keys)} starts or ends with whitespace, which no "
+                    "X-API-Key header can carry; remove it from HYBRID_AGENT_API_KEYS"
+                )
+            if len(value) < MIN_API_KEY_LENGTH:
+                raise ValueError(
+                    f"API key {i + 1} of {len(keys)} has {len(value)} characters; every key in "
+                    f"HYBRID_AGENT_API_KEYS needs at least {MIN_API_KEY_LENGTH} (make one with "
+                    "`python -c 'import secrets; print(secrets.token_urlsafe(32))'`)"
+                )
+        return keys
 
     @property
     def sqlalchemy_url(self) -> str:
@@ -94,6 +144,22 @@ class Settings(BaseSettings):
     @property
     def planner_cache_dir(self) -> Path:
         return self.planner.cache_dir or self.data_dir / "planner_cache"
+
+    def secrets(self) -> list[str]:
+        """Every secret these settings hold: API keys, the planner's key and URL password."""
+        return [k.get_secret_value() for k in self.api_keys] + self.planner.secrets()
+
+
+REDACTED = "[redacted]"
+_BEARER = re.compile(r"(?i)\b(bearer\s+)[^\s\"',;]+")
+
+
+def redact(text: str, secrets: list[str]) -> str:
+    """``text`` without any of ``secrets`` (nor anything sent as a ``Bearer`` token): for error
+    text that is stored or shown, which may echo what an endpoint was sent."""
+    for secret in sorted((s for s in secrets if s), key=len, reverse=True):
+        text = text.replace(secret, REDACTED)
+    return _BEARER.sub(lambda m: m.group(1) + REDACTED, text)
 
 
 def get_settings(**overrides: Any) -> Settings:

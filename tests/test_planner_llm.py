@@ -377,6 +377,90 @@ def test_non_chat_completion_body_falls_back(openai_stub: OpenAIStub) -> None:
     assert_fallback(ask_strategy(make(openai_stub)), "bad_response", RULES_STRATEGY)
 
 
+# --------------------------------------------------------------------------- hostile replies
+
+
+def _completion_text(content: str, **extra: Any) -> str:
+    body = chat_reply(content).body
+    assert isinstance(body, dict)
+    return json.dumps({**body, **extra})
+
+
+@pytest.mark.parametrize("chunked", [False, True], ids=["content-length", "chunked"])
+def test_oversized_reply_falls_back_without_being_used(
+    openai_stub: OpenAIStub, chunked: bool
+) -> None:
+    # A valid answer, padded past the limit: it must not be read whole, let alone used.
+    text = _completion_text(json.dumps(to_wire(GOOD_STRATEGY)), padding="x" * 300_000)
+    openai_stub.script(Reply(body=text, chunked=chunked))
+    planned = ask_strategy(make(openai_stub, max_reply_bytes=100_000, max_retries=0))
+    assert_fallback(planned, "bad_response: reply", RULES_STRATEGY)
+    assert "100000" in str(planned.call.fallback_reason)
+
+
+def test_reply_under_the_limit_is_used(openai_stub: OpenAIStub) -> None:
+    text = _completion_text(json.dumps(to_wire(GOOD_STRATEGY)), padding="x" * 50_000)
+    openai_stub.script(Reply(body=text, chunked=True))
+    planned = ask_strategy(make(openai_stub, max_reply_bytes=100_000))
+    assert planned.call.outcome == "ok" and planned.value == GOOD_STRATEGY
+
+
+DEEP = "[" * 50_000 + "]" * 50_000
+
+
+def test_deeply_nested_content_is_invalid_not_a_crash(openai_stub: OpenAIStub) -> None:
+    openai_stub.script(chat_reply(DEEP), chat_reply('{"horizon": ' + DEEP + "}"))
+    planned = ask_strategy(make(openai_stub))
+    assert_fallback(planned, "invalid:", RULES_STRATEGY)
+    assert len(openai_stub.requests) == 2
+
+
+def test_deeply_nested_completion_body_falls_back(openai_stub: OpenAIStub) -> None:
+    openai_stub.script(Reply(body='{"choices": ' + DEEP + "}"))
+    assert_fallback(ask_strategy(make(openai_stub)), "bad_response", RULES_STRATEGY)
+
+
+@pytest.mark.parametrize("number", ["NaN", "Infinity", "-Infinity", "1e999", "-1e999"])
+def test_non_finite_numbers_in_an_answer_are_invalid(openai_stub: OpenAIStub, number: str) -> None:
+    text = json.dumps(to_wire(GOOD_STRATEGY))
+    assert '"value": 0.8' in text
+    bad = text.replace('"value": 0.8', f'"value": {number}')
+    openai_stub.script(chat_reply(bad), chat_reply(bad))
+    assert_fallback(ask_strategy(make(openai_stub)), "invalid:", RULES_STRATEGY)
+
+
+@pytest.mark.parametrize(
+    ("capability", "data", "answer"), CAPABILITIES, ids=[c[0] for c in CAPABILITIES]
+)
+def test_every_answer_model_rejects_non_finite_numbers(
+    capability: str, data: Any, answer: BaseModel
+) -> None:
+    """Every float of every answer, nested ones and map values included, must be finite."""
+    plain = answer.model_dump(mode="json")
+    found = 0
+
+    def poison(node: Any) -> Any:
+        nonlocal found
+        if isinstance(node, dict):
+            return {k: poison(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [poison(v) for v in node]
+        if isinstance(node, float):
+            found += 1
+            return float("nan")
+        return node
+
+    bad = poison(plain)
+    assert found, f"{capability}: the example has no float to poison"
+    with pytest.raises(ValueError, match="finite"):
+        type(answer).model_validate(bad)
+    found = 0
+    bad_input = poison(data.model_dump(mode="json"))
+    if found:  # TaskInfo has no float
+        with pytest.raises(ValueError, match="finite"):
+            type(data).model_validate(bad_input)
+
+
 # --------------------------------------------------------------------------- server without schemas
 
 
@@ -393,7 +477,8 @@ def test_400_on_json_schema_switches_to_json_mode_and_remembers(openai_stub: Ope
     assert first.response_format is not None and first.response_format["type"] == "json_schema"
     assert second.response_format == {"type": "json_object"}
     assert len(second.messages) == len(first.messages)  # schema appended to the system message
-    assert json.dumps(wire_schema(Strategy), separators=(",", ":")) in second.messages[0]["content"]
+    sent = narrow_to_features(wire_schema(Strategy), CTX)  # the schema this context is sent
+    assert json.dumps(sent, separators=(",", ":")) in second.messages[0]["content"]
     assert planner.schema_supported is False
 
     openai_stub.script(chat_reply(to_wire(GOOD_STRATEGY)))
@@ -627,3 +712,21 @@ def test_planner_code_never_executes_or_unpickles_anything() -> None:
                 if any(n.split(".")[0] in banned_modules for n in names):
                     offenders.append(f"{path.name}:{node.lineno} import")
     assert offenders == []
+
+
+def test_fallback_reasons_never_carry_the_endpoint_key(openai_stub: OpenAIStub) -> None:
+    key = "sk-secret-0123456789"
+    openai_stub.script(error_reply(401, f"Incorrect API key provided: {key}."))
+    planned = ask_strategy(make(openai_stub, api_key=key))
+    assert_fallback(planned, "http_401", RULES_STRATEGY)
+    assert key not in str(planned.call.fallback_reason)
+    assert "[redacted]" in str(planned.call.fallback_reason)
+
+
+def test_unreachable_reason_never_carries_a_url_password() -> None:
+    settings = PlannerSettings(
+        kind="llm", base_url="http://user:pw-0123456789@127.0.0.1:1/v1", max_retries=0
+    )
+    planned = LLMPlanner(settings=settings).strategy(CTX)
+    assert planned.call.outcome == "fallback"
+    assert "pw-0123456789" not in str(planned.call.fallback_reason)

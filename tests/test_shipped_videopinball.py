@@ -47,7 +47,8 @@ def _wait(server: LiveServer, episode_id: str) -> dict:  # type: ignore[type-arg
 
 @pytest.mark.parametrize("planner", [{"kind": "rules", "mode": "sync"}, None])
 def test_video_pinball_plays_with_the_trained_executor_by_default(
-    server: LiveServer, planner: dict | None  # type: ignore[type-arg]
+    server: LiveServer,
+    planner: dict | None,  # type: ignore[type-arg]
 ) -> None:
     c = server.client
     models = {m["name"]: m for m in c.get("/v1/models").json()["items"]}

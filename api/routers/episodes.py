@@ -12,6 +12,7 @@ from fastapi.responses import FileResponse
 from api.deps import EpisodesDep, ExecutorsDep, RunnerDep
 from api.errors import ProblemError, not_found, problem_responses, unprocessable
 from api.executors import ModelError
+from api.runner import NotRunHereError
 from api.schemas import (
     EpisodeCreate,
     EpisodeList,
@@ -22,13 +23,14 @@ from api.schemas import (
     StrategyChangePublic,
     StrategyTimeline,
 )
-from api.validation import check_env_id, check_video_support
+from api.validation import MAX_INDEX, check_env_id, check_video_support
 from hybrid_agent.agent import NO_PLANNER
 from hybrid_agent.config import PlannerKind
 from hybrid_agent.store import EpisodeRepository, EpisodeRow, is_id
 from hybrid_agent.video import MEDIA_TYPES
 
 router = APIRouter(prefix="/v1/episodes", tags=["episodes"])
+RETRY_AFTER_S = "5"
 
 
 def _row(episodes: EpisodeRepository, episode_id: str) -> EpisodeRow:
@@ -54,7 +56,7 @@ def _succeeded(episodes: EpisodeRepository, episode_id: str) -> EpisodeRow:
     name="create_episode",
     status_code=202,
     response_model=EpisodePublic,
-    responses=problem_responses(422),
+    responses=problem_responses(422, 429),
 )
 def create_episode(
     body: EpisodeCreate,
@@ -73,6 +75,14 @@ def create_episode(
         raise unprocessable("body.model", str(e), "unknown_model") from None
     seed = body.seed if body.seed is not None else secrets.randbelow(2**31)
     planner = body.planner
+    if runner.full():
+        raise ProblemError(
+            429,
+            f"{runner.max_unfinished} episodes are queued or running, the most this service "
+            "accepts; retry later",
+            kind="too-many-episodes",
+            headers={"Retry-After": RETRY_AFTER_S},
+        )
     row = episodes.create(
         owner=runner.owner,
         env_id=body.env_id,
@@ -93,6 +103,28 @@ def create_episode(
     return EpisodePublic.from_row(row)
 
 
+@router.post(
+    "/{episode_id}/cancel",
+    name="cancel_episode",
+    status_code=202,
+    response_model=EpisodePublic,
+    responses=problem_responses(404, 409),
+)
+def cancel_episode(episode_id: str, episodes: EpisodesDep, runner: RunnerDep) -> EpisodePublic:
+    """Cancel: a queued episode at once; a running one stops at its next step (nothing of it
+    is kept). Poll ``links.self`` until it is ``cancelled``."""
+    row = _row(episodes, episode_id)
+    if row.status not in ("queued", "running"):
+        raise ProblemError(409, f"episode {episode_id} is already {row.status}", kind="conflict")
+    try:
+        runner.cancel(episode_id)
+    except NotRunHereError:
+        raise ProblemError(
+            409, f"episode {episode_id} is not run by this service instance", kind="conflict"
+        ) from None
+    return EpisodePublic.from_row(_row(episodes, episode_id))
+
+
 @router.get("", name="list_episodes", response_model=EpisodeList)
 def list_episodes(
     episodes: EpisodesDep,
@@ -101,7 +133,7 @@ def list_episodes(
     planner: PlannerKind | Literal["none"] | None = None,
     status: EpisodeStatus | None = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
 ) -> EpisodeList:
     """Newest first, filtered by env, model, planner and status."""
     rows, total = episodes.find(
@@ -135,8 +167,8 @@ def _floats(values: np.ndarray) -> list[float | None]:
 def get_episode_steps(
     episode_id: str,
     episodes: EpisodesDep,
-    start: Annotated[int, Query(ge=0)] = 0,
-    stop: Annotated[int | None, Query(ge=0)] = None,
+    start: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
+    stop: Annotated[int | None, Query(ge=0, le=MAX_INDEX)] = None,
 ) -> EpisodeSteps:
     """Actions, raw and shaped rewards, lives, Q statistics, hashes and feature timelines."""
     row = _succeeded(episodes, episode_id)

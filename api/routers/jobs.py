@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from datetime import datetime
 from typing import Annotated, Any, Literal
@@ -19,11 +19,14 @@ from fastapi import APIRouter, FastAPI, Header, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
+from starlette.types import Receive, Scope, Send
 
-from api.deps import StoreDep
-from api.errors import ProblemError, not_found, unprocessable
+from api.deps import SettingsDep, StoreDep
+from api.errors import ProblemError, field_error, not_found, problem_responses, unprocessable
+from api.validation import MAX_INDEX
+from hybrid_agent.config import Settings
 from hybrid_agent.planner.protocol import PlannerCall
-from hybrid_agent.store import JobEventRow, JobRow
+from hybrid_agent.store import JobEventRow, JobRow, ModelRegistry
 from hybrid_agent.store.jobs import TERMINAL, JobRepository
 from hybrid_agent.training.spec import JobSpec
 from hybrid_agent.training.supervisor import JobSupervisor, SupervisorOptions
@@ -34,6 +37,9 @@ JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 SSE_POLL_S = 0.25
 SSE_KEEPALIVE_S = 15.0
 SSE_BATCH = 500
+SSE_RETRY_AFTER_S = 5
+JOB_RETRY_AFTER_S = 30
+PAGE_DEFAULT, PAGE_MAX = 1000, 10_000
 
 
 class JobPublic(BaseModel):
@@ -86,10 +92,16 @@ class JobRecord(BaseModel):
     transitions: list[JobEvent]
     stages: list[JobEvent]
     analyses: list[JobEvent]
+    next_after: int | None = Field(
+        description="More of the record follows: pass this as `after` for the next page."
+    )
 
 
 class PlannerCallList(BaseModel):
     items: list[PlannerCall]
+    total: int
+    limit: int
+    offset: int
 
 
 def _public(repo: JobRepository, row: JobRow) -> JobPublic:
@@ -128,14 +140,59 @@ def _wake(request: Request) -> None:
         supervisor.wake()
 
 
-@router.post("", name="create_job", status_code=202, response_model=JobPublic)
+@router.post(
+    "",
+    name="create_job",
+    status_code=202,
+    response_model=JobPublic,
+    responses=problem_responses(409, 429),
+)
 def create_job(spec: JobSpec, store: StoreDep, request: Request, response: Response) -> JobPublic:
-    """Queue a job; it starts when a worker slot is free (``settings.max_concurrent_jobs``)."""
+    """Queue a job; it starts when a worker slot is free (``settings.max_concurrent_jobs``).
+
+    A ``model_name`` that names an existing model is a 409, unless it is a job-trained model
+    of the same env and ``replace_model`` is true; so is one that an unfinished job will
+    register.
+    """
     repo = JobRepository(store)
+    settings: Settings = request.app.state.settings
+    _, queued = repo.find(status="queued", limit=1, offset=0)
+    if queued >= settings.max_queued_jobs:
+        raise ProblemError(
+            429,
+            f"{queued} jobs are waiting for a worker, the most this service accepts; retry later",
+            kind="too-many-jobs",
+            headers={"Retry-After": str(JOB_RETRY_AFTER_S)},
+        )
+    if spec.model_name is not None:
+        _check_model_name(repo, ModelRegistry(store), spec)
     row = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json"))
     _wake(request)
     response.headers["Location"] = f"/v1/jobs/{row.id}"
     return _public(repo, row)
+
+
+def _check_model_name(repo: JobRepository, registry: ModelRegistry, spec: JobSpec) -> None:
+    assert spec.model_name is not None
+    conflict = registry.replace_conflict(spec.model_name, spec.env_id, replace=spec.replace_model)
+    if conflict is None:
+        pending = [
+            job.id
+            for job in repo.with_status("queued", "running")
+            if job.spec.get("model_name") == spec.model_name
+        ]
+        if pending:
+            conflict = (
+                f"job {pending[0]!r} (not finished) will register model {spec.model_name!r}; "
+                "choose another model_name"
+            )
+    if conflict is not None:
+        raise ProblemError(
+            409,
+            conflict,
+            kind="model-exists",
+            errors=[field_error("body.model_name", conflict, "model_exists")],
+        )
 
 
 @router.get("", name="list_jobs", response_model=JobList)
@@ -144,7 +201,7 @@ def list_jobs(
     status: Annotated[JobStatus | None, Query(description="Only jobs in this state.")] = None,
     kind: Annotated[Literal["train", "curriculum"] | None, Query()] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
 ) -> JobList:
     repo = JobRepository(store)
     rows, total = repo.find(status=status, kind=kind, limit=limit, offset=offset)
@@ -157,7 +214,13 @@ def get_job(job_id: str, store: StoreDep) -> JobPublic:
     return _public(repo, _job(repo, job_id))
 
 
-@router.post("/{job_id}/cancel", name="cancel_job", status_code=202, response_model=JobPublic)
+@router.post(
+    "/{job_id}/cancel",
+    name="cancel_job",
+    status_code=202,
+    response_model=JobPublic,
+    responses=problem_responses(409),
+)
 def cancel_job(job_id: str, store: StoreDep, request: Request) -> JobPublic:
     """Cancel: a queued job at once; a running one stops at its next report and checkpoints."""
     repo = JobRepository(store)
@@ -171,10 +234,18 @@ def cancel_job(job_id: str, store: StoreDep, request: Request) -> JobPublic:
 
 
 @router.get("/{job_id}/record", name="get_job_record", response_model=JobRecord)
-def get_job_record(job_id: str, store: StoreDep) -> JobRecord:
+def get_job_record(
+    job_id: str,
+    store: StoreDep,
+    after: Annotated[int, Query(ge=0, le=MAX_INDEX, description="Events after this seq.")] = 0,
+    limit: Annotated[int, Query(ge=1, le=PAGE_MAX, description="Events per page.")] = PAGE_DEFAULT,
+) -> JobRecord:
+    """The record in pages of ``limit`` events (in seq order); ``next_after`` pages on."""
     repo = JobRepository(store)
     _job(repo, job_id)
-    rows = repo.record(job_id)
+    rows = repo.record(job_id, after=after, limit=limit + 1)
+    more = len(rows) > limit
+    rows = rows[:limit]
 
     def of(type: str) -> list[JobEvent]:
         return [JobEvent.from_row(r) for r in rows if r.type == type]
@@ -184,16 +255,24 @@ def get_job_record(job_id: str, store: StoreDep) -> JobRecord:
         transitions=of("stage_transition"),
         stages=of("stage_started"),
         analyses=of("stage_analysis"),
+        next_after=rows[-1].seq if more else None,
     )
 
 
 @router.get(
     "/{job_id}/planner-calls", name="list_job_planner_calls", response_model=PlannerCallList
 )
-def list_job_planner_calls(job_id: str, store: StoreDep) -> PlannerCallList:
+def list_job_planner_calls(
+    job_id: str,
+    store: StoreDep,
+    limit: Annotated[int, Query(ge=1, le=PAGE_MAX)] = PAGE_DEFAULT,
+    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
+) -> PlannerCallList:
+    """The job's planner calls in order, in pages."""
     repo = JobRepository(store)
     _job(repo, job_id)
-    return PlannerCallList(items=repo.planner_calls(job_id))
+    items, total = repo.planner_calls_page(job_id, limit=limit, offset=offset)
+    return PlannerCallList(items=items, total=total, limit=limit, offset=offset)
 
 
 def _sse(row: JobEventRow) -> str:
@@ -209,29 +288,48 @@ def _is_final(row: JobEventRow) -> bool:
     "/{job_id}/events",
     name="stream_job_events",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}}},
+    responses={200: {"content": {"text/event-stream": {}}}, **problem_responses(429)},
 )
 async def stream_job_events(
     job_id: str,
     store: StoreDep,
+    settings: SettingsDep,
     request: Request,
     last_event_id: Annotated[str | None, Header()] = None,
-    after: Annotated[int | None, Query(ge=0, description="Start after this seq.")] = None,
+    after: Annotated[
+        int | None, Query(ge=0, le=MAX_INDEX, description="Start after this seq.")
+    ] = None,
     follow: Annotated[bool, Query(description="Keep streaming until the job ends.")] = True,
 ) -> StreamingResponse:
     """Server-sent events in ``seq`` order; ``id:`` is the seq, so ``Last-Event-ID`` resumes.
 
-    The stream ends after the job's final ``status`` event (or at once with ``follow=false``).
+    The stream ends after the job's final ``status`` event (or at once with ``follow=false``),
+    and at once when resuming at or past the final event of a finished job. At most
+    ``settings.max_event_streams`` streams are open at once; beyond that the answer is 429.
     """
     repo = JobRepository(store)
     await run_in_threadpool(_job, repo, job_id)
+    state = request.app.state
+    limit = settings.max_event_streams
+    if getattr(state, "event_streams", 0) >= limit:
+        raise ProblemError(
+            429,
+            f"{limit} event streams are open, the most this service serves at once; "
+            "retry later, or poll GET /v1/jobs/{id}",
+            kind="too-many-streams",
+            headers={"Retry-After": str(SSE_RETRY_AFTER_S)},
+        )
     if after is None and last_event_id is not None:
-        if not last_event_id.strip().isdigit():
-            raise unprocessable("header.last-event-id", "must be a non-negative integer (a seq)")
-        after = int(last_event_id)
+        text = last_event_id.strip()
+        if not (text.isascii() and text.isdigit() and len(text) <= 19 and int(text) <= MAX_INDEX):
+            raise unprocessable(
+                "header.last-event-id", f"must be an integer from 0 to {MAX_INDEX} (a seq)"
+            )
+        after = int(text)
 
     async def stream() -> AsyncIterator[str]:
         seq, quiet_since = after or 0, time.monotonic()
+        ended = False
         while True:
             rows = await run_in_threadpool(repo.events, job_id, after=seq, limit=SSE_BATCH)
             for row in rows:
@@ -242,18 +340,42 @@ async def stream_job_events(
             if rows:
                 quiet_since = time.monotonic()
                 continue
-            if not follow or await request.is_disconnected():
+            if ended or not follow or await request.is_disconnected():
                 return
+            # Nothing after `seq`: if the job has finished, its final event is at or before
+            # `seq` (a client resuming past it) and nothing more will come. The final event is
+            # written with the terminal status, so one more read gets whatever is left.
+            job = await run_in_threadpool(repo.get, job_id)
+            if job is None or job.status in TERMINAL:
+                ended = True
+                continue
             if time.monotonic() - quiet_since > SSE_KEEPALIVE_S:
                 quiet_since = time.monotonic()
                 yield ": keep-alive\n\n"
             await asyncio.sleep(SSE_POLL_S)
 
-    return StreamingResponse(
+    state.event_streams = getattr(state, "event_streams", 0) + 1
+    return _CountedStream(
         stream(),
+        on_close=lambda: setattr(state, "event_streams", state.event_streams - 1),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
     )
+
+
+class _CountedStream(StreamingResponse):
+    """A streaming response that calls ``on_close`` once it is over, however it ended (done,
+    client gone, cancelled): what keeps the count of open event streams right."""
+
+    def __init__(self, content: AsyncIterator[str], *, on_close: Callable[[], None], **kw: Any):
+        super().__init__(content, **kw)
+        self._on_close = on_close
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            self._on_close()
 
 
 @asynccontextmanager
