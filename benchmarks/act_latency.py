@@ -1,4 +1,5 @@
-"""Latency of one ``Executor.act`` call: dueling Nature CNN and MLP, with and without a strategy.
+"""Latency of one ``Executor.act`` call: dueling Nature CNN and MLP, with and without a strategy
+(and with a strategy of 8 rules of 4 comparisons each, evaluated every call).
 
     python -m benchmarks.act_latency [--calls 2000] [--warmup 200] [--threads 2]
 
@@ -67,19 +68,41 @@ def observations(env_id: str, seed: int) -> tuple[list[np.ndarray], list[str]]:
 
 
 def time_calls(
-    executor: Any, pool: list[np.ndarray], strategy: Any, args: argparse.Namespace
+    executor: Any,
+    pool: list[np.ndarray],
+    strategy: Any,
+    args: argparse.Namespace,
+    features: dict[str, float] | None = None,
 ) -> list[float]:
     """Milliseconds of each of ``args.calls`` calls, after ``args.warmup`` untimed ones."""
     cycle = itertools.cycle(pool)
     for _ in range(args.warmup):
-        executor.act(next(cycle), strategy)
+        executor.act(next(cycle), strategy, features=features)
     out = []
     for _ in range(args.calls):
         obs = next(cycle)
         t0 = time.perf_counter_ns()
-        executor.act(obs, strategy)
+        executor.act(obs, strategy, features=features)
         out.append((time.perf_counter_ns() - t0) / 1e6)
     return out
+
+
+def eight_rules(names: list[str], base: Any) -> tuple[Any, dict[str, float]]:
+    """``base`` plus 8 rules of 4 comparisons each, and features on which only the last
+    comparison of every rule fails: the most work rule evaluation can take (32 comparisons)."""
+    from hybrid_agent.planner.schemas import Condition, StrategyRule
+
+    features = {f"f{i}": float(i) for i in range(4)}
+    rules = [
+        StrategyRule(
+            when=[Condition(feature=f"f{i}", op=">=", value=float(i)) for i in range(3)]
+            + [Condition(feature="f3", op="<", value=float(-r))],
+            action_bias={names[r % len(names)]: 1.0},
+            allowed_actions=names[: max(2, len(names) - 1)],
+        )
+        for r in range(8)
+    ]
+    return base.model_copy(update={"rules": rules}), features
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -114,6 +137,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             rows.append([label, stats["median"], stats["p99"], stats["mean"], stats["n"]])
             out[f"{label}_median_ms"] = stats["median"]
             out[f"{label}_p99_ms"] = stats["p99"]
+        ruled, features = eight_rules(names, strategy)
+        label = f"{name}_rules8"
+        log(f"[act_latency] {label}: {args.calls} calls on {env_id}")
+        stats = describe(time_calls(executor, pool, ruled, args, features))
+        rows.append([label, stats["median"], stats["p99"], stats["mean"], stats["n"]])
+        out[f"{label}_median_ms"] = stats["median"]
+        out[f"{label}_p99_ms"] = stats["p99"]
     print_table(
         f"Executor.act latency, ms ({args.threads} torch threads; cnn = the videopinball preset's "
         f"network with its speed options, cnn_fp32 = the same without them)",

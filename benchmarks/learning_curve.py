@@ -169,13 +169,14 @@ def train(
     args: argparse.Namespace, baseline: dict[str, Any], csv_path: Path, png_path: Path, title: str
 ) -> list[EvalRow]:
     from hybrid_agent.executor import DQN
+    from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES
 
     # This script evaluates on its own schedule; the preset's checkpoints stay on.
     fixed: dict[str, Any] = {"eval_every": 0}
     if args.learning_starts is not None:
         fixed["learning_starts"] = args.learning_starts
     config = our_config("videopinball", args.set, **fixed)
-    env_overrides: dict[str, Any] = {}
+    env_overrides: dict[str, Any] = dict(PRESET_ENV_OVERRIDES.get("videopinball", {}))
     if args.max_episode_steps is not None:
         env_overrides["max_episode_steps"] = args.max_episode_steps
     dqn = DQN(

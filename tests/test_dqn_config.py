@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from hybrid_agent.envs import task_info
 from hybrid_agent.executor import (
     PRESET_ENVS,
     ConfigError,
@@ -15,10 +16,12 @@ from hybrid_agent.executor import (
     load_config,
     parse_assignments,
 )
+from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES
+from hybrid_agent.planner import RulesPlanner
 
 
-def test_videopinball_preset_is_the_seed_configuration() -> None:
-    cfg = get_preset("videopinball")
+def test_videopinball_seed_preset_is_the_seed_configuration() -> None:
+    cfg = get_preset("videopinball_seed")
     assert (cfg.network, cfg.hidden_sizes, cfg.dueling) == ("nature_cnn", [512], True)
     assert (cfg.buffer_size, cfg.batch_size, cfg.optimizer, cfg.learning_rate) == (
         100_000,
@@ -38,6 +41,30 @@ def test_videopinball_preset_is_the_seed_configuration() -> None:
     (term,) = cfg.reward_spec.terms
     assert (term.signal, term.weight) == ("life_lost", -100.0)
     assert PRESET_ENVS["videopinball"] == "ALE/VideoPinball-v5"
+
+
+def test_videopinball_preset_is_the_measured_recipe() -> None:
+    """The seed network and replay, with the learner changes issue 9's runs chose."""
+    cfg, seed = get_preset("videopinball"), get_preset("videopinball_seed")
+    changed = {k for k, v in cfg.model_dump().items() if seed.model_dump()[k] != v}
+    assert changed == {
+        "optimizer",
+        "learning_rate",
+        "optimizer_eps",
+        "n_step",
+        "value_rescale",
+        "terminal_on_life_loss",
+        "exploration_final_eps",
+        "exploration_steps",
+        "target_update_interval",
+        "eval_episodes",
+        "checkpoint_every",
+        "reward_spec",
+    }
+    assert cfg.value_rescale and cfg.terminal_on_life_loss and cfg.reward_spec is None
+    assert PRESET_ENV_OVERRIDES["videopinball"] == {"nudge": 0}
+    rules = RulesPlanner().reward_shaping(task_info("ALE/VideoPinball-v5")).value
+    assert all(t.signal == "action" for t in rules.terms)  # the planner's fix for nudging
 
 
 def test_cartpole_preset_evaluates_greedily_with_20_episodes() -> None:
@@ -130,6 +157,7 @@ def test_config_round_trips_through_json() -> None:
 
 
 def test_exploration_horizon() -> None:
-    assert get_preset("videopinball").exploration_horizon(1_000_000) == 50_000
+    assert get_preset("videopinball_seed").exploration_horizon(1_000_000) == 50_000
+    assert get_preset("videopinball").exploration_horizon(1_000_000) == 100_000
     fractional = load_config({"exploration_steps": None, "exploration_fraction": 0.25})
     assert fractional.exploration_horizon(40_000) == 10_000

@@ -199,10 +199,10 @@ _CARTPOLE = DQNConfig(
     torch_threads=1,  # a 64-wide MLP gains nothing from more threads; spinning ones hurt
 )
 
-# The project's seed study (DESIGN.md): dueling Nature CNN, RMSprop 2.5e-4, eps 1 -> 0.1 over
-# 50k, learning from 10k, hard target sync every 1k, smooth L1, clipping, life-loss -100 (as a
-# RewardSpec), no reward clipping.
-_VIDEOPINBALL = DQNConfig(
+# The project's seed study: dueling Nature CNN, RMSprop 2.5e-4, eps 1 -> 0.1 over 50k, learning
+# from 10k, hard target sync every 1k, smooth L1, clipping, life-loss -100 (as a RewardSpec), no
+# reward clipping. Kept as `videopinball_seed`: it scores 0 at 250k steps (benchmarks/RESULTS.md).
+_VIDEOPINBALL_SEED = DQNConfig(
     network="nature_cnn",
     hidden_sizes=[512],
     dueling=True,
@@ -233,8 +233,42 @@ _VIDEOPINBALL = DQNConfig(
     ),
 )
 
-PRESETS: dict[str, DQNConfig] = {"cartpole": _CARTPOLE, "videopinball": _VIDEOPINBALL}
-PRESET_ENVS: dict[str, str] = {"cartpole": "CartPole-v1", "videopinball": "ALE/VideoPinball-v5"}
+# The shipped Video Pinball executor's recipe (benchmarks/RESULTS.md, issue 9): the seed network
+# and replay; Adam 1e-4 (eps 1.5e-4); 3-step returns; value rescaling for the unclipped score;
+# a lost ball ends the bootstrapped return instead of the -100 penalty, which made a tilted
+# table that seldom drains look good; eps 1 -> 0.01 over 100k; target sync every 2k. It trains
+# without the nudge actions (`PRESET_ENV_OVERRIDES`): held, they tilt the table.
+_VIDEOPINBALL = _VIDEOPINBALL_SEED.model_copy(
+    update={
+        "optimizer": "adam",
+        "learning_rate": 1e-4,
+        "optimizer_eps": 1.5e-4,
+        "n_step": 3,
+        "value_rescale": True,
+        "terminal_on_life_loss": True,
+        "exploration_final_eps": 0.01,
+        "exploration_steps": 100_000,
+        "target_update_interval": 2000,
+        "eval_episodes": 5,
+        "checkpoint_every": 25_000,
+        "reward_spec": None,
+    }
+)
+
+PRESETS: dict[str, DQNConfig] = {
+    "cartpole": _CARTPOLE,
+    "videopinball": _VIDEOPINBALL,
+    "videopinball_seed": _VIDEOPINBALL_SEED,
+}
+PRESET_ENVS: dict[str, str] = {
+    "cartpole": "CartPole-v1",
+    "videopinball": "ALE/VideoPinball-v5",
+    "videopinball_seed": "ALE/VideoPinball-v5",
+}
+# Env overrides a preset is meant to be trained with (they change the action space).
+PRESET_ENV_OVERRIDES: dict[str, dict[str, bool | int | float | str]] = {
+    "videopinball": {"nudge": 0}
+}
 
 
 def get_preset(name: str) -> DQNConfig:

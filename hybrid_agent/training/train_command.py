@@ -26,7 +26,11 @@ DEFAULT_TOTAL_STEPS = {"atari": 1_000_000, "classic_control": 50_000}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=["cartpole", "videopinball"], help="starting config")
+    parser.add_argument(
+        "--preset",
+        choices=["cartpole", "videopinball", "videopinball_seed"],
+        help="starting config",
+    )
     parser.add_argument("--config", type=Path, help="JSON or TOML file of DQNConfig fields")
     parser.add_argument(
         "--set",
@@ -89,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
 def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
     from hybrid_agent.envs import env_family
     from hybrid_agent.executor import DQN, PRESET_ENVS, load_config, parse_assignments
-    from hybrid_agent.executor.config import read_config_file
+    from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES, read_config_file
 
     # Layers, later wins: preset (--preset, else the file's "preset", else by env family),
     # then the file's fields, then each --set.
@@ -103,6 +107,10 @@ def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
     values: dict[str, Any] = {"preset": preset, **file_values}
     config = load_config(values, **parse_assignments(args.assignments))
     total = args.total_steps or DEFAULT_TOTAL_STEPS[family]
+    # The preset's env overrides (e.g. Video Pinball without nudges) when training its own env.
+    env_overrides = (
+        dict(PRESET_ENV_OVERRIDES.get(preset, {})) if env_id == PRESET_ENVS.get(preset) else {}
+    )
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = args.run_dir or Path("runs") / f"{env_id.replace('/', '-')}-{stamp}"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -112,13 +120,21 @@ def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
                 "env_id": env_id,
                 "seed": args.seed,
                 "total_steps": total,
+                "env_overrides": env_overrides,
                 "config": config.model_dump(mode="json"),
             },
             indent=2,
         )
         + "\n"
     )
-    return DQN(config=config, env_id=env_id, seed=args.seed, run_dir=run_dir), total, run_dir
+    dqn = DQN(
+        config=config,
+        env_id=env_id,
+        seed=args.seed,
+        env_overrides=env_overrides,
+        run_dir=run_dir,
+    )
+    return dqn, total, run_dir
 
 
 def _resumed(args: argparse.Namespace) -> tuple[Any, int, Path]:
