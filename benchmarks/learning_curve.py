@@ -63,6 +63,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         prog="python -m benchmarks.learning_curve", description=__doc__.splitlines()[0]
     )
     p.add_argument("--steps", type=positive_int, default=250_000, help="env steps of training")
+    p.add_argument(
+        "--env-id",
+        default=ENV_ID,
+        help="another ALE game, e.g. ALE/Breakout-v5 for the learner regression check",
+    )
+    p.add_argument("--preset", default="videopinball", help="the DQN preset to start from")
     p.add_argument("--eval-every", type=positive_int, default=25_000)
     p.add_argument("--eval-episodes", type=positive_int, default=10)
     p.add_argument(
@@ -96,16 +102,16 @@ def random_baseline(args: argparse.Namespace) -> dict[str, Any]:
     if path.exists():
         loaded: dict[str, Any] = json.loads(path.read_text())
         protocol = (loaded.get("env_id"), loaded.get("max_episode_steps"))
-        if protocol != (ENV_ID, args.max_episode_steps):
+        if protocol != (args.env_id, args.max_episode_steps):
             raise SystemExit(
                 f"{path}: random agent measured on {protocol[0]} with max_episode_steps="
-                f"{protocol[1]}, this run uses {ENV_ID} with {args.max_episode_steps}"
+                f"{protocol[1]}, this run uses {args.env_id} with {args.max_episode_steps}"
             )
         return loaded
     if args.random_json is not None:
         raise SystemExit(f"--random-json: {path} does not exist")
     log(f"[learning_curve] measuring the random agent ({args.random_episodes} episodes)")
-    result = measure(ENV_ID, args.random_episodes, args.seed, args.max_episode_steps)
+    result = measure(args.env_id, args.random_episodes, args.seed, args.max_episode_steps)
     path.write_text(json.dumps(result, indent=1) + "\n")
     return result
 
@@ -169,19 +175,22 @@ def train(
     args: argparse.Namespace, baseline: dict[str, Any], csv_path: Path, png_path: Path, title: str
 ) -> list[EvalRow]:
     from hybrid_agent.executor import DQN
-    from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES
+    from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES, PRESET_ENVS
 
     # This script evaluates on its own schedule; the preset's checkpoints stay on.
     fixed: dict[str, Any] = {"eval_every": 0}
     if args.learning_starts is not None:
         fixed["learning_starts"] = args.learning_starts
-    config = our_config("videopinball", args.set, **fixed)
-    env_overrides: dict[str, Any] = dict(PRESET_ENV_OVERRIDES.get("videopinball", {}))
+    config = our_config(args.preset, args.set, **fixed)
+    own_env = PRESET_ENVS.get(args.preset) == args.env_id
+    env_overrides: dict[str, Any] = dict(
+        PRESET_ENV_OVERRIDES.get(args.preset, {}) if own_env else {}
+    )
     if args.max_episode_steps is not None:
         env_overrides["max_episode_steps"] = args.max_episode_steps
     dqn = DQN(
         config=config,
-        env_id=ENV_ID,
+        env_id=args.env_id,
         seed=args.seed,
         env_overrides=env_overrides,
         run_dir=args.out / "run",
@@ -234,7 +243,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         else f"episodes cut at {args.max_episode_steps} steps"
     )
     title = (
-        f"Our DQN (videopinball preset) on {ENV_ID}\n"
+        f"Our DQN ({args.preset} preset) on {args.env_id}\n"
         f"sticky actions 0.25, noop 30, frameskip 4, {cap}; "
         f"eval epsilon {args.eval_epsilon:g}, {args.eval_episodes} games per point "
         f"({args.final_eval_episodes} at the end)"
