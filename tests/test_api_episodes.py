@@ -83,7 +83,9 @@ def test_cartpole_run_and_fetch(server: LiveServer) -> None:
 def test_videopinball_run_fetch_video_and_strategy_in_actions(server: LiveServer) -> None:
     c = server.client
     e = run_episode(c, env_id="ALE/VideoPinball-v5", seed=0, max_steps=120, record_video=True)
-    assert e["untrained"] and e["model"] is None and e["length"] == 120 and e["truncated"]
+    # The shipped executor acts by default; it was trained without the nudge actions.
+    assert e["model"] == "videopinball-dqn" and not e["untrained"]
+    assert e["length"] == 120 and e["truncated"]
     assert e["action_names"][:2] == ["NOOP", "FIRE"]
     steps = c.get(e["links"]["steps"]).json()
     assert set(steps["lives"]) <= {1, 2, 3, 4, 5} and steps["lives"][0] > 0
@@ -97,7 +99,7 @@ def test_videopinball_run_fetch_video_and_strategy_in_actions(server: LiveServer
     names, actions = e["action_names"], steps["actions"]
     on_plunger = steps["features"]["ball_on_plunger"]  # after each step: decides the next one
     launch = {names.index(a) for a in ("DOWN", "FIRE")}
-    nudges = {names.index(a) for a in ("UPFIRE", "RIGHTFIRE", "LEFTFIRE")}
+    nudges = {names.index(a) for a in ("UPFIRE", "RIGHTFIRE", "LEFTFIRE") if a in names}
     judged = range(first["step"] + 1, e["length"])
     assert all(actions[t] not in nudges for t in judged)
     waiting = [t for t in judged if on_plunger[t - 1] == 1.0]

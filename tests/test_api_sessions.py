@@ -133,7 +133,7 @@ def test_oversized_chunked_act_body_is_413(tmp_path: Any, fast: bool) -> None:
 def test_image_observations_check_dtype_and_accept_base64(server: LiveServer) -> None:
     c = server.client
     s = open_session(c, env_id="ALE/VideoPinball-v5")
-    assert s["untrained"] and s["observation_shape"] == [4, 84, 84]
+    assert s["model"] == "videopinball-dqn" and s["observation_shape"] == [4, 84, 84]
     assert s["observation_dtype"] == "uint8"
     obs = np.random.default_rng(0).integers(0, 256, (4, 84, 84), dtype=np.uint8)
     by_list = c.post(s["links"]["act"], json={"observation": obs.tolist()})
@@ -141,7 +141,7 @@ def test_image_observations_check_dtype_and_accept_base64(server: LiveServer) ->
         s["links"]["act"], json={"observation_b64": base64.b64encode(obs.tobytes()).decode()}
     )
     assert by_list.status_code == by_b64.status_code == 200
-    assert len(by_b64.json()["q_values"]) == 9
+    assert len(by_b64.json()["q_values"]) == len(s["action_names"]) == 6  # no nudge actions
     np.testing.assert_allclose(by_list.json()["q_values"], by_b64.json()["q_values"], rtol=1e-6)
     for bad in (256, 1.5, -1):
         wrong = obs.astype(np.float64)
