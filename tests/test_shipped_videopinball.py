@@ -63,9 +63,11 @@ def test_video_pinball_plays_with_the_trained_executor_by_default(
     assert e["status"] == "succeeded", e["error"]
     assert e["model"] == "videopinball-dqn" and e["untrained"] is False
     assert e["action_names"] == read_meta(MODEL).action_names  # the env was built to match
-    assert e["length"] == 300 and e["raw_return"] > 0  # it launched the ball and scored
+    assert e["length"] == 300
     strategies = c.get(e["links"]["strategies"]).json()["items"]
     if planner is None:
+        # Alone and greedy, this executor seldom launches the ball (benchmarks/RESULTS.md).
         assert e["planner"]["kind"] == "none" and strategies == []
     else:
         assert strategies and strategies[0]["strategy"]["rules"]
+        assert e["raw_return"] > 0  # the launch rule launched the ball and the table scored

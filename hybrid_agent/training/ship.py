@@ -56,6 +56,7 @@ def ship(
     root.mkdir(parents=True, exist_ok=True)
     target = root / name
     staging = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=root))
+    staging.chmod(0o755)  # mkdtemp makes it private; a shipped model is read by every user
     try:
         shutil.copyfile(weights, staging / MODEL_FILE)
         write_json(staging / "meta.json", updated.model_dump(mode="json"))
