@@ -483,7 +483,8 @@ def test_make_replay_picks_the_layout_for_the_observation_space() -> None:
 
 
 def test_frames_from_the_real_atari_pipeline_come_back_bit_exact() -> None:
-    # The DQN preprocessing of DESIGN.md, built directly so only the wrappers' contract is tested.
+    # The DQN preprocessing of make_env (docs/ARCHITECTURE.md, envs/factory.py), built directly
+    # so only the wrappers' contract is tested.
     gym.register_envs(ale_py)
     env = gym.make("ALE/VideoPinball-v5", frameskip=1, max_episode_steps=60)
     env = FrameStackObservation(

@@ -4,7 +4,7 @@
   Storing `next_obs` explicitly (rather than "the next row's obs") costs twice a few floats per
   transition and keeps a truncated episode's real final observation without special cases.
 - `FrameReplayBuffer` keeps stacked uint8 frame observations with every frame stored ONCE in a
-  ring (DESIGN rule 4) and rebuilds the stacks at sample time with index arithmetic.
+  ring (ARCHITECTURE.md rule 4) and rebuilds the stacks at sample time with index arithmetic.
 
 Both compute n-step returns at sample time, vectorised over the batch: a window starting at
 transition t sums `r_t + g r_t+1 + ...` for up to `n_step` rewards and stops at the first end of

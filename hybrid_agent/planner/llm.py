@@ -23,7 +23,8 @@ A fallback answers with the rules planner's answer for the same input. Fallback 
 ``bad_response: ...``, ``invalid: ...``.
 
 Worst case, one call takes ``2 * (max_retries + 1)`` requests of up to ``timeout_s`` each, plus
-the retry waits; the agent never waits for it (it runs off the step path, DESIGN rule 2).
+the retry waits; in async mode the agent never waits for it (it runs off the step path,
+ARCHITECTURE.md rule 2).
 """
 
 from __future__ import annotations

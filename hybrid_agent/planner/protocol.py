@@ -25,7 +25,7 @@ T = TypeVar("T", bound=BaseModel)
 
 
 class PlannerCall(BaseModel):
-    """One planner call, as recorded with the episode or job that made it (DESIGN rule 3)."""
+    """One planner call, recorded with the episode or job that made it (ARCHITECTURE.md rule 3)."""
 
     model_config = ConfigDict(extra="forbid")
 

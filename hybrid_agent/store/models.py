@@ -130,7 +130,7 @@ class EpisodeRow(Base):
 
 
 class PlannerCallRow(Base):
-    """One planner call (DESIGN rule 3), belonging to an episode or to a job."""
+    """One planner call (ARCHITECTURE.md rule 3), belonging to an episode or to a job."""
 
     __tablename__ = "planner_calls"
 

@@ -112,7 +112,8 @@ class PlanningStrategist:
         return self._features
 
     def after_step(self, reward: float, info: Mapping[str, Any], action: int) -> None:
-        # The planner sees the game's own reward, as in recorded episodes (DESIGN rule 5).
+        # The planner sees the game's own reward, as in recorded episodes
+        # (ARCHITECTURE.md rule 5).
         self._rewards.append(float(info.get("raw_reward", reward)))
         self._actions.append(int(action))
         if self._lives is not None:
