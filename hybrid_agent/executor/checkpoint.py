@@ -1,6 +1,6 @@
 """Checkpoints that are safe to load: safetensors weights + JSON metadata, never pickle.
 
-A checkpoint is a directory (layout in COMMON.md):
+A checkpoint is a directory (docs/ARCHITECTURE.md, rule 6):
 
     model.safetensors   the acting network's weights (float32)
     meta.json           CheckpointMeta: format version, env id, config, spaces, action names ...
