@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+import re
 from typing import Any
 
 from fastapi import FastAPI
@@ -35,6 +36,20 @@ OPEN_PATHS = frozenset(
 )
 _HEADER = API_KEY_HEADER.lower().encode()
 _HOST = b"host"
+
+
+# The web console's pages and assets are static shells that hold no data: they ask for a key
+# and send it with every /v1 call they make, so they must load without one. Matched exactly
+# (ids are 32 hex digits, assets plain file names); anything else stays denied by default.
+CONSOLE_PATHS = re.compile(
+    r"/(|episodes|episodes/[0-9a-f]{32}|run|jobs|jobs/new|jobs/[0-9a-f]{32}|analyses"
+    r"|analyses/[0-9a-f]{32}|models|static/[A-Za-z0-9_.-]{1,64})"
+)
+
+
+def is_open_path(path: str) -> bool:
+    """Whether ``path`` (relative to root_path) is served without an API key."""
+    return path in OPEN_PATHS or CONSOLE_PATHS.fullmatch(path) is not None
 
 
 def route_path(scope: Scope) -> str:
@@ -79,7 +94,7 @@ class APIKeyMiddleware:
         elif (
             scope["type"] == "http"
             and self.settings.api_keys
-            and route_path(scope) not in OPEN_PATHS
+            and not is_open_path(route_path(scope))
         ):
             given = next((v for k, v in scope["headers"] if k == _HEADER), None)
             if given is None or not key_matches(given, self.settings):

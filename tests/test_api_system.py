@@ -111,7 +111,7 @@ def test_api_keys_are_checked_under_a_root_path(tmp_path: Path) -> None:
     settings = server_settings_for(tmp_path, api_keys=[ROOT_KEY])
     with run_server(settings, root_path="/api") as live:
         c = live.client  # a proxy in front would strip /api; the app sees /api/v1/...
-        for path in ("/v1/models", "/v1/sessions/x/act", "/v1/nothing-here", "/", "/docsx"):
+        for path in ("/v1/models", "/v1/sessions/x/act", "/v1/nothing-here", "/x", "/docsx"):
             r = c.post(path, json={}) if path.endswith("/act") else c.get(path)
             assert r.status_code == 401, (path, r.status_code)
             assert r.headers["content-type"] == PROBLEM

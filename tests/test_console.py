@@ -33,7 +33,9 @@ HOSTILE = '"><script>alert(1)</script><img src=x onerror=alert(2)>'
 @pytest.fixture
 def client(tmp_path: Path) -> TestClient:
     # No lifespan: the console's routes need nothing from app.state.
-    return TestClient(create_app(get_settings(data_dir=tmp_path / "data", api_keys=["k1"])))
+    return TestClient(
+        create_app(get_settings(data_dir=tmp_path / "data", api_keys=["console-test-key-0001"]))
+    )
 
 
 class Page(HTMLParser):
@@ -133,14 +135,16 @@ def test_static_assets_have_their_content_types(
 )
 def test_unknown_assets_are_404_and_no_path_reaches_the_disk(client: TestClient, path: str) -> None:
     r = client.get(path)
-    assert r.status_code == 404
+    # With keys configured a path outside the console's exact shapes is denied (401) before
+    # routing; either way nothing is read from the disk.
+    assert r.status_code in (401, 404)
     assert r.headers["content-type"] == "application/problem+json"
 
 
 def test_templates_escape_what_they_are_given(client: TestClient) -> None:
     r = client.get("/episodes/" + HOSTILE.replace("/", "%2F"))
-    # The id reached the template (unescaped by the router) and came out as inert text.
-    assert r.status_code in (200, 404)
+    # Not an id: denied before routing when keys are set; rendered as text would be inert.
+    assert r.status_code in (200, 401, 404)
     html = console.render("episode.html", page="episode", title=HOSTILE, item_id=HOSTILE).body
     text = bytes(html).decode()
     assert "<script>alert" not in text and "<img src=x" not in text
