@@ -1,5 +1,7 @@
-"""Video Pinball end to end on a small budget: frames replay, bf16 CNN updates, metrics,
-checkpoints, evaluation on raw score, and a checkpoint round trip with identical actions."""
+"""Video Pinball end to end on a small budget, with the preset the shipped executor was trained
+with (value rescaling, a lost ball ending the return, no nudge actions): frames replay, bf16 CNN
+updates, metrics, checkpoints, evaluation on raw score, and a checkpoint round trip with
+identical actions."""
 
 from __future__ import annotations
 
@@ -36,7 +38,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[DQN, Path]:
         config=config,
         env_id="ALE/VideoPinball-v5",
         seed=0,
-        env_overrides={"max_episode_steps": 400},
+        env_overrides={"max_episode_steps": 400, "nudge": 0},
         run_dir=run_dir,
     )
     dqn.learn(STEPS)
@@ -55,10 +57,13 @@ def test_updates_are_finite_and_logged(run: tuple[DQN, Path]) -> None:
     assert dqn.learner.n_updates == expected_updates
     assert records[-1]["train/n_updates"] == expected_updates
     assert records[-1]["time/total_timesteps"] == STEPS
-    assert records[-1]["rollout/exploration_rate"] == pytest.approx(0.1)
-    # Raw game score and shaped reward are reported apart; shaping here only subtracts.
+    assert records[-1]["rollout/exploration_rate"] == pytest.approx(
+        dqn.config.exploration_final_eps
+    )
+    # Raw game score and shaped reward are reported apart (the preset shapes nothing).
     last = records[-1]
-    assert last["rollout/ep_shaped_rew_mean"] <= last["rollout/ep_rew_mean"]
+    assert last["rollout/ep_shaped_rew_mean"] == last["rollout/ep_rew_mean"]
+    assert dqn.config.value_rescale and dqn.config.terminal_on_life_loss
     assert (run_dir / "tensorboard").is_dir()
 
 
@@ -85,8 +90,9 @@ def test_checkpoint_round_trip_gives_identical_actions(
     dqn, _ = run
     executor, meta = load_executor(dqn.save(tmp_path / "model"))
     assert meta.env_id == "ALE/VideoPinball-v5" and meta.observation.dtype == "uint8"
-    assert meta.action_names == dqn.action_names and len(meta.action_names) == 9
-    assert meta.reward_spec is not None and meta.reward_spec.terms[0].signal == "life_lost"
+    assert meta.action_names == dqn.action_names and len(meta.action_names) == 6  # no nudges
+    assert meta.env_overrides["nudge"] == 0
+    assert meta.reward_spec is None or meta.reward_spec.terms == []
     obs = dqn.replay.sample(16).obs
     for o in obs:
         mine, theirs = dqn.executor.act(o), executor.act(o)
@@ -98,6 +104,6 @@ def test_evaluation_reports_raw_scores(run: tuple[DQN, Path]) -> None:
     dqn, _ = run
     returns = dqn.evaluate(2)
     assert len(returns) == 2
-    # Raw pinball score: never negative (the -100 life-loss shaping is not in it).
+    # Raw pinball score: never negative.
     assert all(r >= 0 for r in returns)
     assert dqn.evaluate(2) == returns  # same seeds, own RNG: repeatable
