@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test lint chromium clean
+.PHONY: install run test lint chromium firefox clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -29,7 +29,14 @@ chromium:
 	@command -v chromium >/dev/null 2>&1 || { apt-get update -q && \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; }
 
-test: lint chromium
+# The console's Firefox tests drive Debian's firefox-esr over Marionette (no geckodriver).
+# Installed when missing and we are root; otherwise nothing (those tests skip, saying how).
+firefox:
+	@command -v firefox-esr >/dev/null 2>&1 || command -v firefox >/dev/null 2>&1 || \
+	  [ "$$(id -u)" != 0 ] || { apt-get update -q && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q firefox-esr; }
+
+test: lint chromium firefox
 	$(VENV)/bin/pytest
 
 clean:
