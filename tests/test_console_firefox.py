@@ -226,22 +226,15 @@ def test_firefox_cartpole_episode_page_plots_bands_and_scrubs(
             ".map(l => l.getAttribute('x1'))"
         )
         assert len(cursors) >= 4
-        if width == 1280:  # at 390 px they are not: see the xfail test below
-            assert len(set(cursors)) == 1  # every plot's cursor at one x
+        assert len(set(cursors)) == 1  # every plot's cursor at one x
     assert len(shown) == 2  # the readout's text followed the scrubber
     check_screen(ff, server, width)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="console bug: charts take their figure's width when drawn, and the first ones are "
-    "drawn before the page grows a (classic, 12 px) scrollbar; only a window resize redraws "
-    "them, so at 390 px the return and rewards plots are 12 px wider than their figures and "
-    "their cursor is off the others' x. Chromium's mobile emulation (overlay scrollbars) hides it",
-)
 def test_firefox_narrow_episode_plots_fit_their_figures(
     server: LiveServer, episodes: dict[str, Any], firefox: Firefox
 ) -> None:
+    """Charts drawn before the page grew a (classic, 12 px) scrollbar are redrawn to fit."""
     ff = firefox
     ff.window_size(390, 844)
     goto(ff, server, f"/episodes/{episodes['cartpole']['id']}")

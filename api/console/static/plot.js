@@ -235,12 +235,19 @@ const Plot = (() => {
     }
   }
 
-  /* A group of charts sharing the x axis and one cursor; re-rendered when the width changes. */
+  /* A group of charts sharing the x axis and one cursor; re-rendered when the width changes.
+     Each chart's figure is watched (ResizeObserver, not window "resize"), so a chart drawn
+     before the page grew a scrollbar is redrawn at the width the scrollbar leaves. */
   class Group {
-    constructor() { this.charts = []; this.lastWidth = 0; this.timer = null;
-      window.addEventListener("resize", () => { clearTimeout(this.timer); this.timer = setTimeout(() => this.rerender(), 150); });
+    constructor() { this.charts = []; this.timer = null;
+      const later = () => { clearTimeout(this.timer); this.timer = setTimeout(() => this.rerender(), 100); };
+      // Redrawn in the observer's callback (before the next paint): no stale frame to see.
+      this.observer = new ResizeObserver(() => {
+        if (this.charts.some((c) => Math.max(240, Math.floor(c.root.clientWidth || 600)) !== c.width)) this.rerender();
+      });
+      window.addEventListener("resize", later);
     }
-    add(chart) { this.charts.push(chart); chart.render(); return chart; }
+    add(chart) { this.charts.push(chart); chart.render(); this.observer.observe(chart.root); return chart; }
     setCursor(x) { for (const c of this.charts) c.setCursor(x); }
     rerender() { for (const c of this.charts) c.render(); }
   }
