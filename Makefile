@@ -24,9 +24,10 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy hybrid_agent api
 
-# The HTML-report test renders in headless Chromium (Debian's package; installed when missing).
+# The HTML-report and console tests render in headless Chromium (Debian's package): installed
+# when missing and we are root; otherwise nothing (those tests skip, saying how to install it).
 chromium:
-	@command -v chromium >/dev/null 2>&1 || { apt-get update -q && \
+	@command -v chromium >/dev/null 2>&1 || [ "$$(id -u)" != 0 ] || { apt-get update -q && \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; }
 
 # The console's Firefox tests drive Debian's firefox-esr over Marionette (no geckodriver).
