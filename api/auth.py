@@ -4,7 +4,8 @@ The check is a pure ASGI middleware rather than a route dependency: it covers ev
 (including ones added later to ``api.routers.ROUTERS``) and costs one header scan instead of a
 dependency resolution per request on the act path. :func:`document_api_keys` adds the scheme to
 the OpenAPI document. It denies by default: only the system routes (``/livez``, ``/readyz``,
-``/metrics``) and the docs (:data:`OPEN_PATHS`) stay open, matched on the path relative to the
+``/metrics``), the docs (:data:`OPEN_PATHS`) and the web console's data-free page shells and
+assets (:data:`CONSOLE_PATHS`) stay open, matched on the path relative to the
 app's ``root_path`` (``uvicorn --root-path``, or the app mounted under a prefix), which is the
 path the router matches too.
 
