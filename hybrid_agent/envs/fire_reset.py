@@ -5,9 +5,10 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
+from gymnasium.utils import RecordConstructorArgs
 
 
-class FireOnReset(gym.Wrapper[Any, Any, Any, Any]):
+class FireOnReset(gym.Wrapper[Any, Any, Any, Any], RecordConstructorArgs):
     """After ``reset``, take the FIRE action once and return what follows it.
 
     Many Atari games show a static screen until FIRE is pressed; without this wrapper an
@@ -17,7 +18,8 @@ class FireOnReset(gym.Wrapper[Any, Any, Any, Any]):
     """
 
     def __init__(self, env: gym.Env[Any, Any]) -> None:
-        super().__init__(env)
+        RecordConstructorArgs.__init__(self)  # env.spec can then rebuild the wrapper stack
+        gym.Wrapper.__init__(self, env)
         meanings: list[str] = env.unwrapped.get_action_meanings()  # type: ignore[attr-defined]
         if "FIRE" not in meanings:
             raise ValueError(f"FireOnReset needs a FIRE action; this env has {meanings}")

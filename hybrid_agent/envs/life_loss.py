@@ -5,9 +5,10 @@ from __future__ import annotations
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
+from gymnasium.utils import RecordConstructorArgs
 
 
-class LifeLossInfo(gym.Wrapper[Any, Any, Any, Any]):
+class LifeLossInfo(gym.Wrapper[Any, Any, Any, Any], RecordConstructorArgs):
     """Set ``info["lives"]`` (int) and ``info["life_lost"]`` (bool) on reset and every step.
 
     Lives are read from the inner env's ``info["lives"]`` (ALE reports it). Envs without lives
@@ -17,7 +18,8 @@ class LifeLossInfo(gym.Wrapper[Any, Any, Any, Any]):
     """
 
     def __init__(self, env: gym.Env[Any, Any]) -> None:
-        super().__init__(env)
+        RecordConstructorArgs.__init__(self)  # env.spec can then rebuild the wrapper stack
+        gym.Wrapper.__init__(self, env)
         self._lives = 0
 
     def reset(

@@ -14,13 +14,14 @@ from collections.abc import Sequence
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
+from gymnasium.utils import RecordConstructorArgs
 
 from hybrid_agent.envs.describers import Describer
 from hybrid_agent.envs.families import action_names
 from hybrid_agent.planner.schemas import RewardSpec
 
 
-class RewardShapingWrapper(gym.Wrapper[Any, Any, Any, Any]):
+class RewardShapingWrapper(gym.Wrapper[Any, Any, Any, Any], RecordConstructorArgs):
     """Return ``spec``'s shaped reward; keep the game's reward in ``info["raw_reward"]``.
 
     Per step, with ``r`` the reward of the wrapped env (semantics of ``RewardTerm``):
@@ -55,7 +56,10 @@ class RewardShapingWrapper(gym.Wrapper[Any, Any, Any, Any]):
         *,
         action_names: Sequence[str] | None = None,
     ) -> None:
-        super().__init__(env)
+        RecordConstructorArgs.__init__(
+            self, spec=spec, describer=describer, action_names=action_names
+        )
+        gym.Wrapper.__init__(self, env)
         self.reward_spec = spec
         self._describer = describer
         names = self._action_names(env, spec, action_names)
