@@ -82,19 +82,23 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
     from hybrid_agent.executor import DQN
     from hybrid_agent.planner import RulesPlanner
 
-    env = make_env(ENV_ID, seed=SEED_BASE)
     start = time.perf_counter()
     model: str | None = None
     if arm == "random":
+        env = make_env(ENV_ID, seed=SEED_BASE)
         returns, lengths = play_episodes(
             lambda _obs: int(env.action_space.sample()), env, args.games, SEED_BASE
         )
     else:
+        # A DQN, not a bare network: its executor (exploration RNG included) is built exactly as
+        # in training and in the recorded results, whatever the seed derivation is.
         if arm == "planner_only":
             dqn = _untrained_executor_dqn()
         else:
             dqn = DQN.load(args.model)
             model = str(args.model)
+        # The model's space overrides (nudge=0) shape the env it plays, as the service does.
+        env = make_env(ENV_ID, seed=SEED_BASE, **dqn.env_overrides)
         agent = HybridAgent(
             executor=dqn.executor,
             planner=RulesPlanner() if arm in ("planner_only", "hierarchical") else None,
