@@ -11,7 +11,13 @@ import pytest
 import torch
 from torch import nn
 
-from hybrid_agent.envs import action_names, describer_for, make_env, task_info
+from hybrid_agent.envs import (
+    PINBALL_NUDGE_ACTIONS,
+    action_names,
+    describer_for,
+    make_env,
+    task_info,
+)
 from hybrid_agent.executor import Executor
 from hybrid_agent.planner import (
     EpisodeDigest,
@@ -75,6 +81,10 @@ def test_the_strategy_never_allows_a_nudge_and_names_only_real_features() -> Non
     obs = np.zeros((4, 84, 84), np.uint8)
     high = {**features, "ball_x": 80.0, "ball_y": 60.0}
     assert NAMES[executor.act(obs, strategy_for(high), features=high).action] != "LEFTFIRE"
+
+
+def test_the_planner_and_the_env_name_the_same_nudges() -> None:
+    assert PINBALL_NUDGES == PINBALL_NUDGE_ACTIONS
 
 
 def test_without_the_features_it_needs_no_rule_is_sent() -> None:

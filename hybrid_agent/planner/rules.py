@@ -49,12 +49,13 @@ PINBALL_LOW_Y = 160.0
 PINBALL_MID_X = 80.0
 LAUNCH_HORIZON = 16
 DEFAULT_HORIZON = 100
+# The same three as hybrid_agent.envs.PINBALL_NUDGE_ACTIONS (this module does not import envs;
+# tests/test_pinball_rules.py checks the two agree).
 PINBALL_NUDGES = ("UPFIRE", "RIGHTFIRE", "LEFTFIRE")
 NUDGE_PENALTY = -50.0  # per nudge step, in game points; a bumper hit scores 100
 # Flip when the ball is this low on its side of the table (the bare rule of the issue that
 # asked for rules; thresholds chosen by benchmarks/videopinball_arms' rule sweep).
 PINBALL_FLIP_Y = 160.0
-PINBALL_FLIP_NEEDS_FALLING = False
 # A flipper already held up cannot flip: once the ball falls below this, drop the flippers
 # (NOOP) so the flip rules below meet it with a real stroke.
 PINBALL_READY_Y = 120.0
@@ -171,15 +172,12 @@ def _pinball_strategy(ctx: PlanningContext) -> Strategy:
     for side, op in (("LEFT", "<"), ("RIGHT", ">=")):
         if not (has_features and side in names):
             continue
-        when = [
-            Condition(feature="ball_y", op=">=", value=PINBALL_FLIP_Y),
-            Condition(feature="ball_x", op=op, value=PINBALL_MID_X),
-        ]
-        if PINBALL_FLIP_NEEDS_FALLING:
-            when.append(Condition(feature="ball_vy", op=">", value=0.0))
         rules.append(
             StrategyRule(
-                when=when,
+                when=[
+                    Condition(feature="ball_y", op=">=", value=PINBALL_FLIP_Y),
+                    Condition(feature="ball_x", op=op, value=PINBALL_MID_X),
+                ],
                 action_bias={side: 1.0},
                 rationale=f"Ball low on the {side.lower()}: raise the {side.lower()} flipper.",
             )
