@@ -119,10 +119,11 @@ class Session:
         (a client-side Atari env has no emulator here to read); strategies' rules use them
         and so does the planner. ValueError names an unknown feature.
         """
-        names = self.agent.describer.feature_names if self.agent.describer is not None else []
-        unknown = sorted(set(features or {}) - set(names))
-        if unknown:
-            raise ValueError(f"features: unknown feature(s) {unknown}; this env has {names}")
+        if features is not None:
+            known = self.agent.describer.feature_names if self.agent.describer else []
+            unknown = sorted(set(features) - set(known))
+            if unknown:
+                raise ValueError(f"features: unknown feature(s) {unknown}; this env has {known}")
         if episode_start and self.step_count > 0:
             self.start_episode()
         if reward is not None:
