@@ -5,7 +5,7 @@ The check is a pure ASGI middleware rather than a route dependency: it covers ev
 dependency resolution per request on the act path. :func:`document_api_keys` adds the scheme to
 the OpenAPI document. It denies by default: only the system routes (``/livez``, ``/readyz``,
 ``/metrics``), the docs (:data:`OPEN_PATHS`) and the web console's data-free page shells and
-assets (:data:`CONSOLE_PATHS`) stay open, matched on the path relative to the
+assets (``api.console.CONSOLE_PATHS``) stay open, matched on the path relative to the
 app's ``root_path`` (``uvicorn --root-path``, or the app mounted under a prefix), which is the
 path the router matches too.
 
@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
-import re
 from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from api.console import CONSOLE_PATHS
 from api.errors import ProblemError, document_problems
 from hybrid_agent.config import Settings
 
@@ -37,15 +37,6 @@ OPEN_PATHS = frozenset(
 )
 _HEADER = API_KEY_HEADER.lower().encode()
 _HOST = b"host"
-
-
-# The web console's pages and assets are static shells that hold no data: they ask for a key
-# and send it with every /v1 call they make, so they must load without one. Matched exactly
-# (ids are 32 hex digits, assets plain file names); anything else stays denied by default.
-CONSOLE_PATHS = re.compile(
-    r"/(|episodes|episodes/[0-9a-f]{32}|run|jobs|jobs/new|jobs/[0-9a-f]{32}|analyses"
-    r"|analyses/[0-9a-f]{32}|models|static/[A-Za-z0-9_.-]{1,64})"
-)
 
 
 def is_open_path(path: str) -> bool:

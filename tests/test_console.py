@@ -189,3 +189,16 @@ def test_console_html_asks_for_the_key_the_way_auth_expects() -> None:
 
     assert f'KEY_HEADER = "{API_KEY_HEADER}"' in core
     assert "sessionStorage" in core and "localStorage" not in core
+
+
+def test_every_console_route_is_one_of_the_paths_served_without_a_key() -> None:
+    sample = {"{episode_id}": "0" * 32, "{job_id}": "a" * 32, "{analysis_id}": "f" * 32}
+    paths = [r.path for r in console.router.routes]  # type: ignore[attr-defined]
+    assert len(paths) >= 10
+    for path in paths:
+        for field, value in sample.items():
+            path = path.replace(field, value)
+        path = path.replace("{name}", "console.css")
+        assert console.CONSOLE_PATHS.fullmatch(path), path
+    for denied in ("/v1/models", "/episodes/x", "/static/../app.py", "/jobs/new/x"):
+        assert not console.CONSOLE_PATHS.fullmatch(denied), denied

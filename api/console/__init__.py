@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import mimetypes
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,14 @@ HERE = Path(__file__).parent
 STATIC_DIR = HERE / "static"
 TEMPLATE_DIR = HERE / "templates"
 STATIC_PREFIX = "/static/"
+# The exact paths of this router's pages and assets. They are data-free shells (they ask for an
+# API key and send it with every /v1 call they make), so api.auth serves them without a key;
+# ids are 32 hex digits and assets plain file names, anything else stays denied by default.
+# tests/test_console.py checks every route below matches.
+CONSOLE_PATHS = re.compile(
+    r"/(|episodes|episodes/[0-9a-f]{32}|run|jobs|jobs/new|jobs/[0-9a-f]{32}|analyses"
+    r"|analyses/[0-9a-f]{32}|models|static/[A-Za-z0-9_.-]{1,64})"
+)
 
 CSP = (
     "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data: blob:; "
