@@ -442,10 +442,11 @@ def test_nbytes_of_full_size_frame_buffer_is_one_frame_per_transition() -> None:
     stacked_twice = capacity * 2 * STACK * 84 * 84
     assert buffer.nbytes < 0.15 * stacked_twice
     frames = (capacity + STACK) * 84 * 84
-    per_transition = 8 + 4 + 1 + 1 + 8  # action, reward, terminated, truncated, frame position
+    # action, reward, terminated, truncated, guide, frame position
+    per_transition = 8 + 4 + 1 + 1 + 2 + 8
     assert buffer.nbytes == frames + capacity * per_transition
     plain = ReplayBuffer(capacity=1_000, obs_shape=(4,), seed=0)
-    assert plain.nbytes == 1_000 * (2 * 4 * 4 + 8 + 4 + 1 + 1)
+    assert plain.nbytes == 1_000 * (2 * 4 * 4 + 8 + 4 + 1 + 1 + 2)
 
 
 def test_invalid_arguments_name_the_field() -> None:

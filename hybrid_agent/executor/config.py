@@ -78,6 +78,18 @@ class DQNConfig(BaseModel):
     value_rescale_eps: float = Field(
         1e-3, gt=0.0, le=1.0, description="The eps of the value rescaling h."
     )
+    guide_margin: float = Field(
+        0.0,
+        ge=0.0,
+        le=100.0,
+        description="Large-margin loss of DQfD (Hester et al. 2018) towards the action a "
+        "strategy rule chose, on the training states where one held (needs a strategist in "
+        "`learn`): `max_a [Q(s,a) + m*(a != g)] - Q(s,g)`. Distils the planner's rules into "
+        "the executor, in the network's value space (h-space with value_rescale). 0 = off.",
+    )
+    guide_weight: float = Field(
+        1.0, gt=0.0, le=100.0, description="Weight of the guide margin loss (DQfD's lambda_2)."
+    )
     terminal_on_life_loss: bool = Field(
         False,
         description="A lost life ends the bootstrapped return in the replay (the env plays on): "

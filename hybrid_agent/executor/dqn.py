@@ -194,6 +194,7 @@ class DQN:
         obs = self._obs
         assert obs is not None
         episode = self._episode
+        guide = -1
         if strategist is None:
             action = self.executor.select(obs, epsilon=epsilon, temperature=temperature)
         else:
@@ -202,14 +203,14 @@ class DQN:
             result = self.executor.act(
                 obs, strategy, explore=epsilon, temperature=temperature, features=features
             )
-            action = result.action
+            action, guide = result.action, result.guide
         next_obs, reward, terminated, truncated, info = self.env.step(action)
         cfg = self.config
         stored = training_reward(float(reward), clip=cfg.reward_clip, scale=cfg.reward_scale)
         # A lost life may end the bootstrap (the replay then opens a new episode at next_obs)
         # while the env plays on; the episode counters below follow the real episode.
         ends = terminated or (cfg.terminal_on_life_loss and bool(info.get("life_lost", False)))
-        self.replay.add(obs, action, stored, next_obs, ends, truncated and not ends)
+        self.replay.add(obs, action, stored, next_obs, ends, truncated and not ends, guide=guide)
         self.num_timesteps += 1
         if strategist is not None:
             strategist.after_step(float(reward), info, action)

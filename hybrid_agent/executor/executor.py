@@ -63,6 +63,9 @@ class ActResult:
     skill: str
     epsilon: float  # the exploration probability that applied to this step
     explored: bool  # the action was drawn at random (or sampled off the argmax, Boltzmann)
+    # The greedy action under the first rule that held (whatever was taken), -1 when none
+    # held: the label of the learner's guide margin (DQNConfig.guide_margin).
+    guide: int = -1
 
 
 @dataclass(frozen=True, slots=True)
@@ -196,15 +199,21 @@ class Executor:
         q = self._q_one(plan, obs)
         direction = plan.direction(features)
         epsilon = direction.epsilon if direction.epsilon is not None else _probability(explore)
+        scores: np.ndarray | None = None
+        guide = -1
+        if direction is not plan.base:  # a rule held: label the state with its choice
+            scores = directed_scores(q, direction.bias, direction.mask)
+            guide = int(scores.argmax())
         if epsilon > 0.0 and self._rng.random() < epsilon:
             action = int(direction.allowed[self._rng.integers(direction.allowed.size)])
-            return ActResult(action, q, plan.skill, epsilon, True)
-        scores = directed_scores(q, direction.bias, direction.mask)
+            return ActResult(action, q, plan.skill, epsilon, True, guide)
+        if scores is None:
+            scores = directed_scores(q, direction.bias, direction.mask)
         greedy = int(scores.argmax())
         if temperature is None or direction.epsilon is not None:
-            return ActResult(greedy, q, plan.skill, epsilon, False)
+            return ActResult(greedy, q, plan.skill, epsilon, False, guide)
         action = self._boltzmann(scores, temperature)
-        return ActResult(action, q, plan.skill, epsilon, action != greedy)
+        return ActResult(action, q, plan.skill, epsilon, action != greedy, guide)
 
     def select(
         self, obs: npt.ArrayLike, *, epsilon: float = 0.0, temperature: float | None = None

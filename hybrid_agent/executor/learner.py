@@ -73,6 +73,18 @@ def make_optimizer(config: DQNConfig, params: list[nn.Parameter]) -> torch.optim
     return torch.optim.Adam(params, lr=config.learning_rate, eps=config.optimizer_eps, fused=True)
 
 
+def guide_margin_loss(q: torch.Tensor, guides: torch.Tensor, margin: float) -> torch.Tensor | None:
+    """DQfD's large-margin loss, mean over the labelled rows (`guides >= 0`; None if none):
+    `max_a [Q(s,a) + margin * (a != g)] - Q(s,g)`: zero once the guide's action leads every
+    other by `margin`, so it shapes the ranking without fixing the values."""
+    labelled = guides >= 0
+    if not bool(labelled.any()):
+        return None
+    q, g = q[labelled], guides[labelled].unsqueeze(1)
+    margins = torch.full_like(q, margin).scatter_(1, g, 0.0)
+    return ((q + margins).max(dim=1).values - q.gather(1, g).squeeze(1)).mean()
+
+
 class Learner:
     """Double-DQN (by default) regression of `Q(s, a)` onto n-step targets from the replay."""
 
@@ -101,9 +113,16 @@ class Learner:
                 chooser = self.online(next_obs) if self.config.double_dqn else next_q_target
                 next_actions = chooser.argmax(dim=1, keepdim=True)
                 next_q = next_q_target.gather(1, next_actions).squeeze(1)
-            q = self.online(obs).gather(1, actions).squeeze(1)
+            q_all = self.online(obs)
+            q = q_all.gather(1, actions).squeeze(1)
         targets = self.targets(returns, discounts, next_q.float())
         loss = self.loss_fn(q.float(), targets)
+        if self.config.guide_margin > 0.0 and batch.guides is not None:
+            guided = guide_margin_loss(
+                q_all.float(), torch.from_numpy(batch.guides), self.config.guide_margin
+            )
+            if guided is not None:
+                loss = loss + self.config.guide_weight * guided
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grads = [p.grad for p in self.params if p.grad is not None]

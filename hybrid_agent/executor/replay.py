@@ -27,7 +27,7 @@ import os
 import tempfile
 import threading
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, Self, runtime_checkable
 
@@ -57,6 +57,9 @@ class ReplaySample:
     next_obs: np.ndarray  # (B, *obs_shape), observation after the window's last step
     discounts: np.ndarray  # (B,) float32, gamma**k, or 0 when the window hit a termination
     indices: np.ndarray  # (B,) int64, ring slots of the window's first transition
+    # (B,) int64: the action a strategy rule chose at obs (the first transition), -1 where
+    # none held; None when the buffer was sampled without guides.
+    guides: np.ndarray | None = None
 
 
 @runtime_checkable
@@ -86,6 +89,7 @@ class Replay(Protocol):
         next_obs: npt.ArrayLike,
         terminated: bool,
         truncated: bool,
+        guide: int = -1,
     ) -> None: ...
 
     def sample(self, batch_size: int) -> ReplaySample: ...
@@ -113,7 +117,15 @@ class _TransitionRing(ABC):
 
     _KIND: ClassVar[str]
     # The arrays `save` writes; `_written` says how many leading rows of each hold data.
-    _SAVED_ARRAYS: ClassVar[tuple[str, ...]] = ("_actions", "_rewards", "_terminated", "_truncated")
+    _SAVED_ARRAYS: ClassVar[tuple[str, ...]] = (
+        "_actions",
+        "_rewards",
+        "_terminated",
+        "_truncated",
+        "_guides",
+    )
+    # Arrays a file written before they existed may lack: they load as their fill value.
+    _OPTIONAL_ARRAYS: ClassVar[dict[str, int]] = {"_guides": -1}
 
     def __init__(self, *, capacity: int, n_step: int, gamma: float, seed: int | None) -> None:
         _require(int(capacity) >= 1, "capacity", f"must be >= 1, got {capacity}")
@@ -128,6 +140,7 @@ class _TransitionRing(ABC):
         self._rewards = np.empty(self._capacity, dtype=np.float32)
         self._terminated = np.empty(self._capacity, dtype=np.bool_)
         self._truncated = np.empty(self._capacity, dtype=np.bool_)
+        self._guides = np.full(self._capacity, -1, dtype=np.int16)
         self._count = 0  # transitions ever added
         self._oldest = 0  # logical index of the oldest stored transition
         self._last_end = -1  # logical index of the latest transition that ended an episode
@@ -163,19 +176,27 @@ class _TransitionRing(ABC):
         next_obs: npt.ArrayLike,
         terminated: bool,
         truncated: bool,
+        guide: int = -1,
     ) -> None:
         """Store one env step; `next_obs` is the step's own observation, even on truncation.
 
-        Safe to call from an acting thread while another thread samples.
+        `guide`: the action a strategy rule chose at `obs` (-1: none held), for the learner's
+        guide margin. Safe to call from an acting thread while another thread samples.
         """
+        _require(
+            -1 <= guide < np.iinfo(np.int16).max, "guide", f"must be -1 or an action, got {guide}"
+        )
         with self._lock:
             self._add(obs, action, reward, next_obs, terminated, truncated)
+            self._guides[(self._count - 1) % self._capacity] = guide
 
     def sample(self, batch_size: int) -> ReplaySample:
         """Draw `batch_size` complete n-step windows uniformly, with replacement."""
         _require(int(batch_size) >= 1, "batch_size", f"must be >= 1, got {batch_size}")
         with self._lock:
-            return self._sample(int(batch_size))
+            sample = self._sample(int(batch_size))
+            guides = self._guides[sample.indices].astype(np.int64)
+        return replace(sample, guides=guides)
 
     @abstractmethod
     def _add(
@@ -324,8 +345,11 @@ class _TransitionRing(ABC):
         buffer = cls._from_config(meta["config"])
         buffer._restore_counters(meta["counters"], path)
         for name, array in buffer._arrays().items():
-            stored = data[name.lstrip("_")]
             rows = buffer._written(name)
+            if name.lstrip("_") not in data.files and name in cls._OPTIONAL_ARRAYS:
+                array[:rows] = cls._OPTIONAL_ARRAYS[name]
+                continue
+            stored = data[name.lstrip("_")]
             _require(
                 stored.shape == (rows, *array.shape[1:]) and stored.dtype == array.dtype,
                 "path",
