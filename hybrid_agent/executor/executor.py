@@ -23,6 +23,10 @@ Each strategy is compiled once into index arrays (bias vector, mask, allowed ind
 and for the strategy itself) and cached by object identity, so the per-step cost is one
 forward pass, at most 32 float comparisons and a few numpy ops on an `n_actions`-long vector.
 Not thread-safe: one executor per acting thread.
+
+`act` is `prepare` (compile the strategy, check the observation), one `forward`, then `decide`
+(the strategy's direction and the exploration draws on this executor's RNG). The act batcher
+(`executor/batching.py`) runs the same three for many executors with one forward per batch.
 """
 
 from __future__ import annotations
@@ -110,6 +114,23 @@ class _Plan:
         return self.base
 
 
+@dataclass(frozen=True, slots=True)
+class PreparedAct:
+    """One observation checked against the network its strategy acts with (`Executor.prepare`):
+    the input of one row of a forward pass, then of `Executor.decide` for that row."""
+
+    plan: _Plan
+    obs: np.ndarray  # contiguous, writable, shaped like the network's observations
+
+    @property
+    def network(self) -> nn.Module:
+        return self.plan.network
+
+    @property
+    def skill(self) -> str:
+        return self.plan.skill
+
+
 class Executor:
     """Acts with one of several named Q-networks, applying a planner's `Strategy`."""
 
@@ -195,8 +216,30 @@ class Executor:
             features: This step's describer features, for the strategy's rules (None = no
                 rule holds).
         """
+        prepared = self.prepare(obs, strategy)
+        q = forward(prepared.network, prepared.obs[np.newaxis])[0]
+        return self.decide(prepared, q, explore, temperature=temperature, features=features)
+
+    def prepare(self, obs: npt.ArrayLike, strategy: Strategy | None = None) -> PreparedAct:
+        """The first half of `act`: the strategy compiled (cached) and `obs` checked against
+        the shape of the network it acts with. Raises `ValueError` naming the field."""
         plan = self._plan(strategy)
-        q = self._q_one(plan, obs)
+        return PreparedAct(plan, self._checked(plan, obs))
+
+    def decide(
+        self,
+        prepared: PreparedAct,
+        q: np.ndarray,
+        explore: float | None = None,
+        *,
+        temperature: float | None = None,
+        features: Mapping[str, float] | None = None,
+    ) -> ActResult:
+        """The second half of `act`: the decision for one observation from its raw Q-values
+        `q` (n_actions,), the output of `prepared.network` for `prepared.obs` (alone or as a
+        row of a batch). Draws from this executor's RNG exactly as `act` does; arguments as
+        in `act`."""
+        plan = prepared.plan
         direction = plan.direction(features)
         epsilon = direction.epsilon if direction.epsilon is not None else _probability(explore)
         scores: np.ndarray | None = None
@@ -239,8 +282,7 @@ class Executor:
         batch = _as_array(obs)
         if plan.obs_shape is not None and batch.shape[1:] != plan.obs_shape:
             raise ValueError(f"obs: expected shape (B, {plan.obs_shape}), got {batch.shape}")
-        with torch.inference_mode():
-            q = plan.network(torch.from_numpy(batch)).numpy()
+        q = forward(plan.network, batch)
         actions = directed_scores(q, direction.bias, direction.mask).argmax(axis=1)
         epsilon = direction.epsilon if direction.epsilon is not None else _probability(explore)
         if epsilon > 0.0:
@@ -258,11 +300,14 @@ class Executor:
     # -- internals -----------------------------------------------------------------------------
 
     def _q_one(self, plan: _Plan, obs: npt.ArrayLike) -> np.ndarray:
+        return forward(plan.network, self._checked(plan, obs)[np.newaxis])[0]
+
+    @staticmethod
+    def _checked(plan: _Plan, obs: npt.ArrayLike) -> np.ndarray:
         array = _as_array(obs)
         if plan.obs_shape is not None and array.shape != plan.obs_shape:
             raise ValueError(f"obs: expected shape {plan.obs_shape}, got {array.shape}")
-        with torch.inference_mode():
-            return plan.network(torch.from_numpy(array).unsqueeze(0))[0].numpy()
+        return array
 
     def _boltzmann(self, scores: np.ndarray, temperature: float) -> int:
         if not temperature > 0.0:
@@ -343,6 +388,14 @@ class Executor:
             raise ValueError(
                 f"{field}: unknown action {name!r}; actions: {self.action_names}"
             ) from None
+
+
+def forward(network: nn.Module, batch: np.ndarray) -> np.ndarray:
+    """Raw Q-values (B, n_actions) of a batch of observations: the one forward pass of every
+    acting path (`act`, `act_batch`, `select` and the act batcher)."""
+    with torch.inference_mode():
+        q: np.ndarray = network(torch.from_numpy(batch)).numpy()
+    return q
 
 
 def directed_scores(q: np.ndarray, bias: np.ndarray | None, mask: np.ndarray | None) -> np.ndarray:
