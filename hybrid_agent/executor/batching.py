@@ -1,0 +1,379 @@
+"""`ActBatcher`: one forward pass for the act requests of many callers of the same network.
+
+Dynamic batching as inference servers do it, in front of `Executor` (executor.py). A caller
+(a thread, or a coroutine through `act`) hands `submit` its own executor and the arguments of
+`Executor.act`, and gets a `concurrent.futures.Future` of the very `ActResult` that
+`executor.act` would have returned:
+
+- `submit` runs `executor.prepare` in the caller's thread (strategy compiled and cached,
+  observation copied and checked against its network's shape; no forward) and queues the request.
+  Anything wrong with the request fails its future, never the batcher nor other requests.
+- One worker thread takes the oldest queued request and, with it, the requests queued for the
+  same network object, observation shape and dtype (sessions of one model share the network),
+  oldest first, at most `max_batch`. It stacks them, runs ONE `forward` (under
+  `torch.inference_mode`), then calls each request's `executor.decide` on its row: the same
+  code as `Executor.act`, drawing from that request's own executor's RNG. So grouping changes
+  no draw: an executor's requests are decided in the order they were submitted (a request is
+  held back while an older one of the same executor waits in another group), and different
+  executors share no RNG. Only the float rounding of a batched matmul differs from a forward of
+  one (about 1e-7 relative, measured on the presets' networks).
+- When to run a group: at once when it holds `max_batch` requests, and never later than
+  `window_s` after its oldest request arrived (so a request that waited while the worker was
+  busy goes with the next forward, and `window_s = 0` batches only what is already queued).
+  Within the window the worker waits only for *returners*: callers it answered less than
+  `window_s` ago on this network that have not asked again. A lone client is a returner only
+  until its next request, so it never waits; N clients acting in lockstep are served by one
+  forward as soon as the last of them is back.
+- If the stacked forward raises, each request of the group is run alone, so only a request
+  whose own forward fails gets the error.
+- The queue is bounded (`max_queue`): `submit` raises `QueueFullError` (the service's 429).
+  `close()` fails the queued futures with `BatcherClosedError`, lets the batch in flight finish
+  and joins the worker.
+
+An executor is not thread-safe. While its requests are pending, the worker draws from its RNG
+(`decide`) and its caller may only submit more (`prepare` touches the strategy cache alone),
+not call its `act` (a session holds its lock until the answer comes). The worker is a daemon
+thread that lives until `close()` (or the end of a `with` block).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Hashable, Iterator, Mapping
+from concurrent.futures import Future
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+from torch import nn
+
+from hybrid_agent.executor.executor import ActResult, PreparedAct, forward
+from hybrid_agent.planner.schemas import Strategy
+
+log = logging.getLogger(__name__)
+MAX_BATCH_LIMIT = 1024
+MAX_WINDOW_S = 0.05
+_Key = tuple[int, tuple[int, ...], str]  # id(network), obs shape, obs dtype
+
+
+class QueueFullError(RuntimeError):
+    """`max_queue` requests are already waiting: retry later (the service answers 429)."""
+
+
+class BatcherClosedError(RuntimeError):
+    """The batcher was closed before the request was served."""
+
+
+class BatchedActor(Protocol):
+    """What the batcher needs from an executor: `act` split around its forward pass."""
+
+    def prepare(self, obs: npt.ArrayLike, strategy: Strategy | None = None) -> PreparedAct: ...
+
+    def decide(
+        self,
+        prepared: PreparedAct,
+        q: np.ndarray,
+        explore: float | None = None,
+        *,
+        temperature: float | None = None,
+        features: Mapping[str, float] | None = None,
+    ) -> ActResult: ...
+
+
+@dataclass(slots=True)
+class _Request:
+    actor: BatchedActor
+    prepared: PreparedAct
+    explore: float | None
+    temperature: float | None
+    features: Mapping[str, float] | None
+    key: _Key
+    arrived: float
+    future: Future[ActResult] = field(default_factory=Future)
+
+
+class Returners:
+    """Callers answered less than `window_s` ago that have not asked again, by network key:
+    the requests a batch is worth waiting for. Times are passed in, so this is pure logic."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self._answered: dict[int, tuple[Hashable, float]] = {}
+
+    def answered(self, caller: int, key: Hashable, at: float) -> None:
+        self._answered[caller] = (key, at)
+
+    def returned(self, caller: int) -> None:
+        self._answered.pop(caller, None)
+
+    def expected_until(self, key: Hashable, now: float) -> float | None:
+        """The earliest time one of `key`'s returners stops being expected, or None when none
+        is (expired ones are forgotten)."""
+        expired = [c for c, (_, at) in self._answered.items() if at + self.window_s <= now]
+        for caller in expired:
+            del self._answered[caller]
+        times = [at + self.window_s for k, at in self._answered.values() if k == key]
+        return min(times) if times else None
+
+
+class ActBatcher:
+    """Batches `Executor.act` calls of many callers into one forward per network."""
+
+    def __init__(
+        self,
+        *,
+        max_batch: int = 32,
+        window_s: float = 0.002,
+        max_queue: int = 1024,
+        on_batch: Callable[[int, float], None] | None = None,
+        name: str = "act-batcher",
+    ) -> None:
+        """`on_batch(size, forward_seconds)` is called by the worker after each forward (for
+        metrics; it must not block)."""
+        if not 1 <= max_batch <= MAX_BATCH_LIMIT:
+            raise ValueError(
+                f"max_batch: must be in [1, {MAX_BATCH_LIMIT}] (1 = no batching), got {max_batch}"
+            )
+        if not 0.0 <= window_s <= MAX_WINDOW_S:
+            raise ValueError(
+                f"window_s: must be in [0, {MAX_WINDOW_S}] seconds (0 = batch only what is "
+                f"queued; a few ms is typical), got {window_s}"
+            )
+        if max_queue < 1:
+            raise ValueError(f"max_queue: must be >= 1, got {max_queue}")
+        self.max_batch = int(max_batch)
+        self.window_s = float(window_s)
+        self.max_queue = int(max_queue)
+        self._on_batch = on_batch
+        self._queue: deque[_Request] = deque()
+        self._counts: dict[_Key, int] = {}
+        self._returners = Returners(self.window_s)
+        self._cond = threading.Condition()
+        self._closed = False
+        self._holds = 0
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    # -- callers -------------------------------------------------------------------------------
+
+    def submit(
+        self,
+        executor: BatchedActor,
+        obs: npt.ArrayLike,
+        strategy: Strategy | None = None,
+        explore: float | None = None,
+        *,
+        temperature: float | None = None,
+        features: Mapping[str, float] | None = None,
+    ) -> Future[ActResult]:
+        """Queue one `executor.act(obs, strategy, explore, ...)`; its future holds the result
+        or the request's own error. Raises only `QueueFullError` or `BatcherClosedError`."""
+        if self._closed:  # checked again under the lock; this spares a closed batcher the copy
+            raise BatcherClosedError("act batcher: closed; no more requests are served")
+        try:
+            # A copy: the caller may reuse its buffer (vector envs do) before the forward.
+            prepared = executor.prepare(np.array(obs), strategy)
+        except Exception as error:
+            failed: Future[ActResult] = Future()
+            failed.set_exception(error)
+            return failed
+        array = prepared.obs
+        key = (id(prepared.network), array.shape, array.dtype.str)
+        request = _Request(executor, prepared, explore, temperature, features, key, 0.0)
+        with self._cond:
+            if self._closed:
+                raise BatcherClosedError("act batcher: closed; no more requests are served")
+            if len(self._queue) >= self.max_queue:
+                raise QueueFullError(
+                    f"act batcher: queue full ({self.max_queue} requests waiting, "
+                    "max_queue / act_batch_queue); retry later"
+                )
+            request.arrived = time.monotonic()
+            self._queue.append(request)
+            self._counts[key] = self._counts.get(key, 0) + 1
+            self._returners.returned(id(executor))
+            self._cond.notify()
+        return request.future
+
+    async def act(
+        self,
+        executor: BatchedActor,
+        obs: npt.ArrayLike,
+        strategy: Strategy | None = None,
+        explore: float | None = None,
+        *,
+        temperature: float | None = None,
+        features: Mapping[str, float] | None = None,
+    ) -> ActResult:
+        """`submit` awaited from an event loop: the forward runs on the worker, not the loop.
+        Cancelling the awaiting task drops the request if it has not been taken yet."""
+        future = self.submit(
+            executor, obs, strategy, explore, temperature=temperature, features=features
+        )
+        return await asyncio.wrap_future(future)
+
+    @property
+    def queued(self) -> int:
+        """Requests waiting for a forward."""
+        with self._cond:
+            return len(self._queue)
+
+    @contextmanager
+    def hold(self) -> Iterator[None]:
+        """While held, the worker starts no batch and requests queue up; on release it serves
+        them as if they had arrived together (a deterministic hook for tests and drains)."""
+        with self._cond:
+            self._holds += 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._holds -= 1
+                self._cond.notify()
+
+    def close(self) -> None:
+        """Fail the queued requests with `BatcherClosedError`, finish the batch in flight and
+        stop the worker thread. Idempotent."""
+        with self._cond:
+            pending = list(self._queue)
+            self._queue.clear()
+            self._counts.clear()
+            self._closed = True
+            self._cond.notify_all()
+        for request in pending:
+            if request.future.set_running_or_notify_cancel():
+                request.future.set_exception(
+                    BatcherClosedError("act batcher: closed before this request was served")
+                )
+        if threading.current_thread() is not self._thread:
+            self._thread.join()
+
+    def __enter__(self) -> ActBatcher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- worker --------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                batch = self._next_batch()
+            if batch is None:
+                return
+            self._serve(batch)
+
+    def _next_batch(self) -> list[_Request] | None:
+        """Wait (holding the lock) until a group is due; take it. None once closed."""
+        while not self._closed:
+            if self._holds or not self._queue:
+                self._cond.wait()
+                continue
+            head = self._queue[0]
+            now = time.monotonic()
+            until = self._due(head, now)
+            if until is None:
+                return self._take(head.key)
+            self._cond.wait(until - now)
+        return None
+
+    def _due(self, head: _Request, now: float) -> float | None:
+        """None when `head`'s group should run now, else when to look again."""
+        if self._counts[head.key] >= self.max_batch:
+            return None
+        deadline = head.arrived + self.window_s
+        if now >= deadline:
+            return None
+        expected = self._returners.expected_until(head.key, now)
+        return None if expected is None else min(deadline, expected)
+
+    def _take(self, key: _Key) -> list[_Request]:
+        """The oldest requests of `key`, at most `max_batch`, skipping those of an executor
+        with an older request still queued under another key (its RNG order must hold)."""
+        batch: list[_Request] = []
+        kept: deque[_Request] = deque()
+        blocked: set[int] = set()
+        for request in self._queue:
+            caller = id(request.actor)
+            if request.key == key and len(batch) < self.max_batch and caller not in blocked:
+                batch.append(request)
+            else:
+                blocked.add(caller)
+                kept.append(request)
+        self._queue = kept
+        left = self._counts[key] - len(batch)
+        if left:
+            self._counts[key] = left
+        else:
+            del self._counts[key]
+        return batch
+
+    def _serve(self, batch: list[_Request]) -> None:
+        live = [r for r in batch if r.future.set_running_or_notify_cancel()]
+        outcomes: list[ActResult | BaseException] = []
+        try:
+            if live:
+                started = time.perf_counter()
+                rows = _forward_rows(live)
+                seconds = time.perf_counter() - started
+                for request, row in zip(live, rows, strict=True):
+                    outcomes.append(
+                        row if isinstance(row, BaseException) else _decide(request, row)
+                    )
+                if self._on_batch is not None:
+                    self._on_batch(len(live), seconds)
+        except Exception as error:  # a bug here must not leave callers waiting for ever
+            log.exception("act batcher: serving a batch of %d failed", len(live))
+            outcomes += [error] * (len(live) - len(outcomes))
+        with self._cond:
+            # Before the answers go out: a caller that asks again at once is then not
+            # mistaken for one still expected.
+            now = time.monotonic()
+            for request in batch:
+                self._returners.answered(id(request.actor), request.key, now)
+        for request, outcome in zip(live, outcomes, strict=True):
+            if isinstance(outcome, BaseException):
+                request.future.set_exception(outcome)
+            else:
+                request.future.set_result(outcome)
+
+
+def _forward_rows(live: list[_Request]) -> list[np.ndarray | BaseException]:
+    """Each request's Q-values from one forward of the stacked batch; if that raises, from a
+    forward of each alone, so that only the requests whose own forward fails get an error."""
+    network: nn.Module = live[0].prepared.network
+    try:
+        q = forward(network, np.stack([r.prepared.obs for r in live]))
+        if q.shape[0] != len(live):
+            raise ValueError(f"network: returned {q.shape[0]} rows for a batch of {len(live)}")
+        return list(q)
+    except Exception as error:
+        if len(live) == 1:
+            return [error]
+    rows: list[np.ndarray | BaseException] = []
+    for request in live:
+        try:
+            rows.append(forward(network, request.prepared.obs[np.newaxis])[0])
+        except Exception as error:
+            rows.append(error)
+    return rows
+
+
+def _decide(request: _Request, q: np.ndarray) -> ActResult | BaseException:
+    try:
+        return request.actor.decide(
+            request.prepared,
+            q,
+            request.explore,
+            temperature=request.temperature,
+            features=request.features,
+        )
+    except Exception as error:
+        return error
