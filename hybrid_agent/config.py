@@ -103,6 +103,25 @@ class Settings(BaseSettings):
         64, ge=1, le=10_000, description="Job event streams (SSE) open at once; then 429."
     )
     torch_threads: int | None = Field(None, ge=1, le=256, description="torch intra-op threads.")
+    # Dynamic batching of session act requests (hybrid_agent/executor/batching.py): a forward
+    # of the Nature CNN at batch 32 costs far less than 32 forwards of one, while a lone client
+    # never waits (the window is only spent waiting for clients just answered).
+    act_batch_max: int = Field(
+        32,
+        ge=1,
+        le=1024,
+        description="Most act requests of one model answered by one forward (1 = no batching).",
+    )
+    act_batch_window_ms: float = Field(
+        2.0,
+        ge=0,
+        le=50,
+        description="Longest wait, after a batch's first act request, for clients just answered "
+        "to ask again (0 = batch only what is already queued).",
+    )
+    act_batch_queue: int = Field(
+        1024, ge=1, le=100_000, description="Act requests waiting for a forward at once; then 429."
+    )
 
     @field_validator("data_dir")
     @classmethod
