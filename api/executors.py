@@ -17,9 +17,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from hybrid_agent.envs import SPACE_OVERRIDES, action_names, make_env
+from hybrid_agent.envs import SPACE_OVERRIDES, action_names, env_family, make_env
 from hybrid_agent.executor.checkpoint import load_network, read_meta
-from hybrid_agent.executor.config import get_preset
+from hybrid_agent.executor.config import get_preset, preset_for
 from hybrid_agent.executor.executor import Executor
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.store import ModelRegistry, ModelRow
@@ -189,7 +189,7 @@ def _build_untrained(env_id: str) -> _Loaded:
         shape, dtype, names = tuple(space.shape), np.dtype(space.dtype), action_names(env)
     finally:
         env.close()
-    preset = "videopinball" if len(shape) == 3 else "cartpole"
+    preset = preset_for(env_family(env_id))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(UNTRAINED_SEED)
         network = build_q_network(get_preset(preset), shape, len(names)).eval()

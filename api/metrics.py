@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from hybrid_agent.planner.protocol import PlannerCall
+from hybrid_agent.contracts import PlannerCall
 
 # Buckets in seconds, dense around the act path's targets (p50 <= 3 ms, p99 <= 10 ms).
 LATENCY_BUCKETS = (

@@ -11,8 +11,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from hybrid_agent.config import PlannerKind
-from hybrid_agent.planner import PlannerCall, Strategy
-from hybrid_agent.planner.schemas import Name
+from hybrid_agent.contracts import Name, PlannerCall, Strategy
 from hybrid_agent.store.models import EpisodeRow, ModelRow
 from hybrid_agent.store.models_registry import MODEL_NAME
 

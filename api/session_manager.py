@@ -19,11 +19,10 @@ import numpy as np
 
 from api.executors import ResolvedModel
 from hybrid_agent.agent import RECENT, HybridAgent, PlannerMode, Planning
+from hybrid_agent.contracts import Planner, PlannerCall, PlanningContext, PlanningEvent, Strategy
 from hybrid_agent.envs import Describer, describer_for, env_family, make_env
 from hybrid_agent.executor.executor import ActResult
-from hybrid_agent.planner.protocol import Planner, PlannerCall
 from hybrid_agent.planner.rules import RulesPlanner
-from hybrid_agent.planner.schemas import PlanningContext, PlanningEvent, Strategy
 from hybrid_agent.store.models import new_id
 
 MAX_HISTORY = 64  # strategy changes and planner calls a session keeps (it stores none)

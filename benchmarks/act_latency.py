@@ -90,7 +90,7 @@ def time_calls(
 def eight_rules(names: list[str], base: Any) -> tuple[Any, dict[str, float]]:
     """``base`` plus 8 rules of 4 comparisons each, and features on which only the last
     comparison of every rule fails: the most work rule evaluation can take (32 comparisons)."""
-    from hybrid_agent.planner.schemas import Condition, StrategyRule
+    from hybrid_agent.contracts import Condition, StrategyRule
 
     features = {f"f{i}": float(i) for i in range(4)}
     rules = [
@@ -109,8 +109,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     warn_if_busy()
     set_threads(args.threads)
+    from hybrid_agent.contracts import Strategy
     from hybrid_agent.executor import Executor, build_q_network, get_preset
-    from hybrid_agent.planner.schemas import Strategy
 
     cases = {
         # name: (preset, env id, use the preset's bf16/channels_last options)

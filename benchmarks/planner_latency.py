@@ -22,7 +22,8 @@ from typing import Any
 
 from benchmarks.common import describe, emit_json, log, machine_info, print_table
 from hybrid_agent.config import PlannerSettings
-from hybrid_agent.planner import LLMPlanner, PlanningContext, RulesPlanner, Strategy
+from hybrid_agent.contracts import PlanningContext, Strategy
+from hybrid_agent.planner import LLMPlanner, RulesPlanner
 from hybrid_agent.planner.wire import to_wire
 
 # The stub is a test fixture; reuse it rather than keep a second fake server here.

@@ -30,12 +30,21 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
+from hybrid_agent.contracts import (
+    STEP_ARRAYS,
+    EpisodeRecord,
+    Planned,
+    Planner,
+    PlannerCall,
+    PlanningContext,
+    PlanningEvent,
+    Stopwatch,
+    Strategy,
+    StrategyChange,
+)
 from hybrid_agent.envs import Describer
-from hybrid_agent.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
 from hybrid_agent.executor.executor import Executor
-from hybrid_agent.planner.protocol import Planned, Planner, PlannerCall, Stopwatch
 from hybrid_agent.planner.rules import RulesPlanner
-from hybrid_agent.planner.schemas import PlanningContext, PlanningEvent, Strategy
 
 PlannerMode = Literal["async", "sync"]
 NO_PLANNER = "none"  # the planner name recorded when the executor acts alone

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 from hybrid_agent.agent import HybridAgent
+from hybrid_agent.contracts import EpisodeRecord
 from hybrid_agent.envs import action_names, describer_for, make_env
-from hybrid_agent.episode import EpisodeRecord
 from hybrid_agent.executor import Executor, build_q_network, get_preset
 from hybrid_agent.planner.rules import RulesPlanner
 

@@ -135,9 +135,10 @@ def write_random_checkpoint(path: Path, env_id: str = "CartPole-v1", *, seed: in
     """
     import torch
 
-    from hybrid_agent.envs import action_names, make_env
+    from hybrid_agent.envs import action_names, env_family, make_env
     from hybrid_agent.executor import build_q_network, get_preset
     from hybrid_agent.executor.checkpoint import make_meta, write_checkpoint
+    from hybrid_agent.executor.config import preset_for
 
     env = make_env(env_id)
     shape, dtype, names = (
@@ -147,7 +148,7 @@ def write_random_checkpoint(path: Path, env_id: str = "CartPole-v1", *, seed: in
     )
     env.close()
     assert shape is not None and dtype is not None
-    config = get_preset("videopinball" if len(shape) == 3 else "cartpole")
+    config = get_preset(preset_for(env_family(env_id)))
     torch.manual_seed(seed)
     network = build_q_network(config, shape, len(names), speed=False)
     meta = make_meta(

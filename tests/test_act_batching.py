@@ -21,6 +21,7 @@ from pydantic import ValidationError
 from torch import nn
 
 from hybrid_agent.config import Settings
+from hybrid_agent.contracts import Condition, Strategy, StrategyRule
 from hybrid_agent.executor import ActResult, Executor, build_q_network, get_preset
 from hybrid_agent.executor.batching import (
     MAX_BATCH_LIMIT,
@@ -30,7 +31,6 @@ from hybrid_agent.executor.batching import (
     QueueFullError,
     Returners,
 )
-from hybrid_agent.planner.schemas import Condition, Strategy, StrategyRule
 
 WAIT = 60.0  # seconds: only so that a bug fails the test instead of hanging it
 PINBALL = ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN", "UPFIRE", "RIGHTFIRE", "LEFTFIRE"]

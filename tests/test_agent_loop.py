@@ -18,23 +18,24 @@ from openai_stub import OpenAIStub, chat_reply, openai_stub_fixture
 from hybrid_agent import agent as agent_module
 from hybrid_agent.agent import EpisodeCancelled, HybridAgent, _Frames
 from hybrid_agent.config import PlannerSettings
-from hybrid_agent.envs import describer_for, make_env
-from hybrid_agent.executor.config import get_preset
-from hybrid_agent.executor.executor import Executor
-from hybrid_agent.executor.networks import build_q_network
-from hybrid_agent.planner.llm import LLMPlanner
-from hybrid_agent.planner.protocol import Planned, PlannerCall
-from hybrid_agent.planner.rules import RulesPlanner
-from hybrid_agent.planner.schemas import (
+from hybrid_agent.contracts import (
     Analysis,
     Curriculum,
     EpisodeDigest,
+    Planned,
+    PlannerCall,
     PlanningContext,
     RewardSpec,
     RewardTerm,
     Strategy,
     TaskInfo,
 )
+from hybrid_agent.envs import describer_for, make_env
+from hybrid_agent.executor.config import get_preset
+from hybrid_agent.executor.executor import Executor
+from hybrid_agent.executor.networks import build_q_network
+from hybrid_agent.planner.llm import LLMPlanner
+from hybrid_agent.planner.rules import RulesPlanner
 
 __all__ = ["openai_stub_fixture"]  # the `openai_stub` fixture
 ACTIONS = ["LEFT", "RIGHT"]

@@ -16,12 +16,11 @@ from openai_stub import OpenAIStub, chat_reply
 from hybrid_agent.analysis import analyze_command
 from hybrid_agent.analysis.render_html import render_html
 from hybrid_agent.analysis.render_markdown import md_code_block, md_text, render_markdown
-from hybrid_agent.analysis.report import Report, build_report
+from hybrid_agent.analysis.report import build_report
 from hybrid_agent.config import PlannerSettings, get_settings
-from hybrid_agent.episode import EpisodeRecord
+from hybrid_agent.contracts import Analysis, EpisodeRecord, Report, Suggestion
 from hybrid_agent.planner.llm import LLMPlanner
 from hybrid_agent.planner.rules import RulesPlanner, rules_analysis
-from hybrid_agent.planner.schemas import Analysis, Suggestion
 from hybrid_agent.planner.wire import to_wire
 from hybrid_agent.store import EpisodeRepository, Store, open_store
 from hybrid_agent.store.analyses import KIND, AnalysisRepository
@@ -216,7 +215,7 @@ def test_valid_llm_analysis_is_used(stub: OpenAIStub, pinball: EpisodeRecord) ->
 def test_store_round_trip_and_atomic_save(store: Store, pinball: EpisodeRecord) -> None:
     repo = AnalysisRepository(store)
     report = build_report([pinball], planner=RulesPlanner(), episode_ids=["p"])
-    saved = repo.save(report)
+    saved = repo.save(report, markdown=render_markdown)
     assert saved.id is not None and saved.created_at is not None
     loaded = repo.get(saved.id)
     assert loaded is not None
@@ -234,7 +233,7 @@ def test_store_round_trip_and_atomic_save(store: Store, pinball: EpisodeRecord) 
 
     store.begin = broken_commit  # type: ignore[assignment,method-assign]
     with pytest.raises(RuntimeError):
-        repo.save(report)
+        repo.save(report, markdown=render_markdown)
     # the staged plot files went with the failed commit: only the first report is on disk
     assert [p.name for p in (store.artifacts.root / KIND).iterdir()] == [saved.id]
 

@@ -10,8 +10,8 @@ from openai_stub import OpenAIStub, chat_reply
 from server_fixture import LiveServer, run_server, server_settings_for, wait_episode
 
 from hybrid_agent.config import PlannerSettings
+from hybrid_agent.contracts import EpisodeDigest
 from hybrid_agent.planner.rules import rules_analysis
-from hybrid_agent.planner.schemas import EpisodeDigest
 from hybrid_agent.store import EpisodeRepository
 
 VP, CP = "ALE/VideoPinball-v5", "CartPole-v1"

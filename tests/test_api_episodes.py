@@ -19,7 +19,7 @@ from server_fixture import (
     write_random_checkpoint,
 )
 
-from hybrid_agent.planner.schemas import Strategy
+from hybrid_agent.contracts import Strategy
 
 __all__ = ["openai_stub_fixture"]  # the `openai_stub` fixture
 PROBLEM = "application/problem+json"

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from hybrid_agent.contracts.checkpoint import MODEL_FILE, STATE_FILE, STATE_META_FILE
 from hybrid_agent.executor import (
     DQN,
     CheckpointError,
@@ -18,7 +19,6 @@ from hybrid_agent.executor import (
     load_executor,
     read_meta,
 )
-from hybrid_agent.executor.checkpoint import MODEL_FILE, STATE_FILE, STATE_META_FILE
 
 # A tiny CartPole learner: learns from step 100, a few hundred updates in well under a second.
 SMALL = load_config(
@@ -80,22 +80,22 @@ def test_resume_restores_optimizer_replay_and_rng_exactly(trained: tuple[DQN, Pa
     dqn, path = trained
     resumed = DQN.load(path, resume=True)
     assert (resumed.num_timesteps, resumed.episodes) == (dqn.num_timesteps, dqn.episodes)
-    assert resumed.learner.n_updates == dqn.learner.n_updates
+    assert resumed.update.n_updates == dqn.update.n_updates
     assert resumed.exploration_steps == dqn.exploration_steps
     assert len(resumed.replay) == len(dqn.replay)
     assert resumed.executor.rng_state == dqn.executor.rng_state
     # A copy of the original, to advance it without disturbing the shared fixture.
     original = DQN.load(path, resume=True)
-    for learner in (resumed, original):
-        batch = learner.replay.sample(SMALL.batch_size)
-        learner.learner.update(batch)
+    for model in (resumed, original):
+        batch = model.replay.sample(SMALL.batch_size)
+        model.update.step(batch)
     for a, b in zip(resumed.q_net.parameters(), original.q_net.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
-    target_a = resumed.learner.target.state_dict()
-    target_b = dqn.learner.target.state_dict()
+    target_a = resumed.update.target.state_dict()
+    target_b = dqn.update.target.state_dict()
     assert all(torch.equal(target_a[k], target_b[k]) for k in target_a)
-    optim = resumed.learner.optimizer.state_dict()["state"]
-    assert set(optim) == set(dqn.learner.optimizer.state_dict()["state"])
+    optim = resumed.update.optimizer.state_dict()["state"]
+    assert set(optim) == set(dqn.update.optimizer.state_dict()["state"])
 
 
 def test_resume_needs_state(trained: tuple[DQN, Path], tmp_path: Path) -> None:

@@ -368,9 +368,13 @@ def test_pages_with_no_data_then_with_a_failed_episode_and_job(
 def store_long_episode(settings: Settings, n: int = 27_000, frames: int = 4_000) -> str:
     """A Video-Pinball-sized episode (27,000 steps, 270 strategies, a 4,000-frame GIF) stored
     the way the runner stores one, without spending minutes playing it."""
-    from hybrid_agent.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
-    from hybrid_agent.planner.protocol import PlannerCall
-    from hybrid_agent.planner.schemas import Strategy
+    from hybrid_agent.contracts import (
+        STEP_ARRAYS,
+        EpisodeRecord,
+        PlannerCall,
+        Strategy,
+        StrategyChange,
+    )
     from hybrid_agent.store.episodes import VideoFile
 
     rng = np.random.default_rng(0)

@@ -1,4 +1,4 @@
-"""The curriculum runner's logic, against a scripted learner whose eval return is a function of
+"""The curriculum runner's logic, against a scripted trainee whose eval return is a function of
 the step (so every expected transition step can be worked out by hand)."""
 
 from __future__ import annotations
@@ -11,26 +11,27 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hybrid_agent.episode import STEP_ARRAYS, EpisodeRecord
-from hybrid_agent.planner.protocol import PlannerCall
-from hybrid_agent.planner.rules import RulesPlanner
-from hybrid_agent.planner.schemas import (
+from hybrid_agent.contracts import (
+    STEP_ARRAYS,
     AdvanceRule,
     Analysis,
     Curriculum,
     CurriculumStage,
+    EpisodeRecord,
+    PlannerCall,
     RewardSpec,
     RewardTerm,
     Strategy,
     Suggestion,
 )
+from hybrid_agent.planner.rules import RulesPlanner
 from hybrid_agent.training.curriculum import (
     CurriculumRunner,
     EvalResult,
-    Learner,
     Revision,
     RunnerState,
     StopReason,
+    Trainee,
 )
 from hybrid_agent.training.revise import PlannerReviser, apply_suggestions
 
@@ -46,7 +47,7 @@ class _Progress:
     q_mean: float | None = None
 
 
-class ScriptedLearner:
+class ScriptedTrainee:
     """Eval mean return = step / 10; reports progress every 25 steps."""
 
     def __init__(self, steps: int = 0) -> None:
@@ -82,7 +83,7 @@ class ScriptedLearner:
         (path / "weights.json").write_text(json.dumps({"steps": self._steps}))
 
     @classmethod
-    def load(cls, path: Path) -> ScriptedLearner:
+    def load(cls, path: Path) -> ScriptedTrainee:
         return cls(json.loads((path / "weights.json").read_text())["steps"])
 
 
@@ -133,14 +134,14 @@ def _stages() -> list[CurriculumStage]:
 
 def _runner(
     tmp_path: Path,
-    learner: Learner,
+    trainee: Trainee,
     sink: ListSink,
     state: RunnerState | None = None,
     total: int = 1_000,
     **kw: Any,
 ) -> CurriculumRunner:
     return CurriculumRunner(
-        learner=learner,
+        trainee=trainee,
         state=state or RunnerState(stages=_stages()),
         sink=sink,
         total_steps=total,
@@ -155,10 +156,10 @@ def _runner(
 
 
 def test_stages_advance_by_rule_budget_and_total_steps(tmp_path: Path) -> None:
-    learner, sink = ScriptedLearner(), ListSink()
-    result = _runner(tmp_path, learner, sink).run()
+    trainee, sink = ScriptedTrainee(), ListSink()
+    result = _runner(tmp_path, trainee, sink).run()
 
-    assert result.outcome == "completed" and learner.steps == 1_000
+    assert result.outcome == "completed" and trainee.steps == 1_000
     # easy: eval means 10, 20, 30, 40 at steps 100..400; window-2 mean 35 >= 30 first at 400.
     # medium: its rule can't hold, so its 300-step budget ends it at 700; hard is cut at 1000.
     t = result.state.transitions
@@ -171,18 +172,18 @@ def test_stages_advance_by_rule_budget_and_total_steps(tmp_path: Path) -> None:
     assert t[0]["threshold"] == 30.0 and t[0]["window"] == 2
     assert t[1]["value"] == pytest.approx(60.0)  # window 3 (the default): evals at 500..700
     assert [e[1]["to_stage"] for e in sink.of("stage_transition")] == ["medium", "hard", None]
-    # Each stage's overrides, reward and exploration reach the learner; a stage without a
+    # Each stage's overrides, reward and exploration reach the trainee; a stage without a
     # reward spec gets the empty one (the game's own reward).
     first = {"overrides": {"max_episode_steps": 50}, "reward": RewardSpec(), "eps": 0.3}
-    assert learner.stages[0] == first
-    assert learner.stages[1]["reward"].terms[0].signal == "step"
-    assert len(learner.stages) == 3
+    assert trainee.stages[0] == first
+    assert trainee.stages[1]["reward"].terms[0].signal == "step"
+    assert len(trainee.stages) == 3
     assert [s for s, _ in sink.of("metric")] == list(range(100, 1_001, 100))
 
 
 def test_progress_carries_stage_eta_and_last_eval(tmp_path: Path) -> None:
     sink = ListSink()
-    _runner(tmp_path, ScriptedLearner(), sink).run()
+    _runner(tmp_path, ScriptedTrainee(), sink).run()
     row = next(r for r in sink.progress_rows if r["step"] == 450)
     assert row["stage"] == "medium" and row["stage_index"] == 1 and row["stage_step"] == 50
     assert row["eta_s"] == pytest.approx((1_000 - 450) / 1000.0)
@@ -191,30 +192,30 @@ def test_progress_carries_stage_eta_and_last_eval(tmp_path: Path) -> None:
 
 def test_checkpoints_keep_the_newest_two_with_runner_state(tmp_path: Path) -> None:
     sink = ListSink()
-    _runner(tmp_path, ScriptedLearner(), sink).run()
+    _runner(tmp_path, ScriptedTrainee(), sink).run()
     # every 200 steps, plus at each transition (400 is both; 700 and 1000 are stage ends)
     assert [s for _, s in sink.checkpoints] == [200, 400, 600, 700, 800, 1_000]
     kept = sorted(p.name for p in (tmp_path / "ckpt").iterdir())
-    assert kept == ["step_0000000800", "step_0000001000"]
-    state = RunnerState.load(tmp_path / "ckpt" / "step_0000001000")
+    assert kept == ["step-0000000800", "step-0000001000"]
+    state = RunnerState.load(tmp_path / "ckpt" / "step-0000001000")
     assert state.step == 1_000 and state.stage_index == 3 and len(state.transitions) == 3
 
 
 @pytest.mark.parametrize("stop_at", [150, 425, 690])
 def test_interrupt_then_resume_records_each_step_once(tmp_path: Path, stop_at: int) -> None:
     reference = ListSink()
-    _runner(tmp_path / "ref", ScriptedLearner(), reference).run()
+    _runner(tmp_path / "ref", ScriptedTrainee(), reference).run()
 
     first = ListSink(stop_at=stop_at)
-    interrupted = _runner(tmp_path, ScriptedLearner(), first).run()
+    interrupted = _runner(tmp_path, ScriptedTrainee(), first).run()
     assert interrupted.outcome == "interrupted" and interrupted.checkpoint is not None
     assert interrupted.state.step == stop_at + (25 - stop_at % 25) % 25  # the callback's step
 
     ckpt = interrupted.checkpoint
     second = ListSink()
-    learner = ScriptedLearner.load(ckpt)
-    resumed = _runner(tmp_path, learner, second, state=RunnerState.load(ckpt)).run()
-    assert resumed.outcome == "completed" and learner.steps == 1_000
+    trainee = ScriptedTrainee.load(ckpt)
+    resumed = _runner(tmp_path, trainee, second, state=RunnerState.load(ckpt)).run()
+    assert resumed.outcome == "completed" and trainee.steps == 1_000
     assert resumed.state.transitions == _runner_transitions(reference)
     metrics = first.of("metric") + second.of("metric")
     assert metrics == reference.of("metric")  # each step once, none missing, same values
@@ -229,10 +230,10 @@ def _runner_transitions(sink: ListSink) -> list[dict[str, Any]]:
 
 def test_cancel_stops_and_checkpoints(tmp_path: Path) -> None:
     sink = ListSink(stop_at=300, reason="cancel")
-    learner = ScriptedLearner()
-    result = _runner(tmp_path, learner, sink).run()
-    assert result.outcome == "cancelled" and learner.steps == 300
-    assert result.checkpoint == tmp_path / "ckpt" / "step_0000000300"
+    trainee = ScriptedTrainee()
+    result = _runner(tmp_path, trainee, sink).run()
+    assert result.outcome == "cancelled" and trainee.steps == 300
+    assert result.checkpoint == tmp_path / "ckpt" / "step-0000000300"
     assert RunnerState.load(result.checkpoint).step == 300
     assert not sink.of("completed")
 
@@ -242,7 +243,7 @@ class OneRevision:
         self.calls: list[tuple[str, list[str]]] = []
 
     def revise(
-        self, *, learner: Learner, done: list[CurriculumStage], remaining: list[CurriculumStage]
+        self, *, trainee: Trainee, done: list[CurriculumStage], remaining: list[CurriculumStage]
     ) -> Revision | None:
         self.calls.append((done[-1].name, [s.name for s in remaining]))
         if done[-1].name != "easy":
@@ -254,19 +255,19 @@ class OneRevision:
 
 
 def test_reviser_replaces_the_remaining_stages(tmp_path: Path) -> None:
-    sink, reviser, learner = ListSink(), OneRevision(), ScriptedLearner()
-    result = _runner(tmp_path, learner, sink, reviser=reviser).run()
+    sink, reviser, trainee = ListSink(), OneRevision(), ScriptedTrainee()
+    result = _runner(tmp_path, trainee, sink, reviser=reviser).run()
     assert reviser.calls == [("easy", ["medium", "hard"])]  # the last stage is never revised
     assert [s.name for s in result.state.stages] == ["easy", "detour"]
     assert [(x["from_stage"], x["to_stage"], x["step"]) for x in result.state.transitions] == [
         ("easy", "detour", 400),
         ("detour", None, 600),
     ]
-    assert learner.stages[1]["eps"] == 0.5
+    assert trainee.stages[1]["eps"] == 0.5
     record = {"because": "test", "changed": True}
     names = {"stages_before": ["medium", "hard"], "stages_after": ["detour"]}
     assert sink.of("stage_analysis") == [(400, {**record, **names})]
-    assert result.state.revisions == 1 and learner.steps == 600
+    assert result.state.revisions == 1 and trainee.steps == 600
 
 
 # ---------------------------------------------------------------------- planner revisions
@@ -381,7 +382,7 @@ def test_planner_reviser_turns_a_rules_analysis_into_a_revision() -> None:
         seed=11,
     )
     done = [CurriculumStage(name="shaped", epsilon=0.3, budget_steps=500)]
-    revision = reviser.revise(learner=ScriptedLearner(), done=done, remaining=_mc_stages())
+    revision = reviser.revise(trainee=ScriptedTrainee(), done=done, remaining=_mc_stages())
     assert recorded == [("shaped", 2, 11)]
     assert [c.capability for c in calls] == ["analyze"] and calls[0].backend == "rules"
     kinds = {f["kind"] for f in revision.record["findings"]}

@@ -20,9 +20,7 @@ from hybrid_agent.analysis.detectors import (
     runs,
 )
 from hybrid_agent.analysis.digest import digest
-from hybrid_agent.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
-from hybrid_agent.planner.protocol import PlannerCall
-from hybrid_agent.planner.schemas import Strategy
+from hybrid_agent.contracts import STEP_ARRAYS, EpisodeRecord, PlannerCall, Strategy, StrategyChange
 
 NAMES = ["NOOP", "FIRE", "UP", "DOWN"]
 

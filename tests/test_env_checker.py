@@ -10,8 +10,8 @@ from typing import Any
 import pytest
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 
+from hybrid_agent.contracts import RewardSpec, RewardTerm
 from hybrid_agent.envs import make_env
-from hybrid_agent.planner.schemas import RewardSpec, RewardTerm
 
 SHAPED = RewardSpec(
     terms=[RewardTerm(signal="life_lost", weight=-1.0), RewardTerm(signal="step", weight=-0.01)]

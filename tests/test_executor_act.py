@@ -7,9 +7,9 @@ import pytest
 import torch
 from torch import nn
 
+from hybrid_agent.contracts import Strategy
 from hybrid_agent.executor import Executor, QNetwork
 from hybrid_agent.executor.executor import BIAS_FLOOR
-from hybrid_agent.planner.schemas import Strategy
 
 NAMES = ["NOOP", "FIRE", "UP", "DOWN", "LEFT"]
 

@@ -1,5 +1,5 @@
 """Distilling the planner's rules into the executor: the rule's choice labels the state
-(`ActResult.guide`), the replay keeps the label, and the learner's large-margin loss
+(`ActResult.guide`), the replay keeps the label, and the update's large-margin loss
 (DQNConfig.guide_margin, DQfD) pulls the executor's own ranking towards it."""
 
 from __future__ import annotations
@@ -11,13 +11,12 @@ import pytest
 import torch
 from torch import nn
 
+from hybrid_agent.contracts import Condition, Planned, PlanningContext, Strategy, StrategyRule
 from hybrid_agent.executor import DQN, DQNConfig, Executor, load_config
-from hybrid_agent.executor.learner import Learner, guide_margin_loss
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.executor.replay import ReplayBuffer
+from hybrid_agent.executor.update import DQNUpdate, guide_margin_loss
 from hybrid_agent.planner import RulesPlanner
-from hybrid_agent.planner.protocol import Planned
-from hybrid_agent.planner.schemas import Condition, PlanningContext, Strategy, StrategyRule
 from hybrid_agent.training.strategist import PlanningStrategist
 
 NAMES = ["NOOP", "LEFT", "RIGHT"]
@@ -67,10 +66,10 @@ def test_margin_loss_is_zero_once_the_guide_leads_by_the_margin() -> None:
     assert guide_margin_loss(q, torch.full((4,), -1), 0.8) is None
 
 
-def _learner(**fields: object) -> Learner:
+def _update(**fields: object) -> DQNUpdate:
     config = DQNConfig(network="mlp", hidden_sizes=[8], batch_size=4, buffer_size=16, **fields)
     torch.manual_seed(0)
-    return Learner(
+    return DQNUpdate(
         config=config,
         online=build_q_network(config, (3,), 3),
         target=build_q_network(config, (3,), 3),
@@ -87,14 +86,14 @@ def _filled_replay(guide: int) -> ReplayBuffer:
 
 
 def test_updates_with_guides_move_q_towards_the_guided_action() -> None:
-    guided = _learner(guide_margin=0.8, learning_rate=3e-3)
-    plain = _learner(learning_rate=3e-3)
+    guided = _update(guide_margin=0.8, learning_rate=3e-3)
+    plain = _update(learning_rate=3e-3)
     replay = _filled_replay(guide=2)
     obs = torch.from_numpy(replay.sample(8).obs)
     for _ in range(300):
         batch = replay.sample(4)
-        guided.update(batch)
-        plain.update(batch)
+        guided.step(batch)
+        plain.step(batch)
     with torch.no_grad():
         lead = lambda net: net(obs)[:, 2] - net(obs)[:, :2].max(dim=1).values  # noqa: E731
         assert bool((lead(guided.online) > 0.5).all())
@@ -102,12 +101,12 @@ def test_updates_with_guides_move_q_towards_the_guided_action() -> None:
 
 
 def test_unlabelled_batches_and_a_zero_margin_leave_the_update_unchanged() -> None:
-    a, b = _learner(guide_margin=0.8), _learner()
+    a, b = _update(guide_margin=0.8), _update()
     labelled = _filled_replay(guide=1).sample(4)
     for batch in (_filled_replay(guide=-1).sample(4), _filled_replay(guide=-1).sample(4)):
-        assert a.update(batch) == b.update(batch)
-    c = _learner(guide_margin=0.0)
-    assert c.update(labelled) == _learner().update(labelled)
+        assert a.step(batch) == b.step(batch)
+    c = _update(guide_margin=0.0)
+    assert c.step(labelled) == _update().step(labelled)
 
 
 # --------------------------------------------------------------------------- the replay
@@ -178,4 +177,4 @@ def test_training_with_rules_stores_their_choice_for_the_states_they_held() -> N
     right = dqn.action_names.index("RIGHT")
     np.testing.assert_array_equal(sample.guides[leaning], right)
     np.testing.assert_array_equal(sample.guides[~leaning], -1)
-    assert dqn.learner.n_updates > 0
+    assert dqn.update.n_updates > 0

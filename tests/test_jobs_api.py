@@ -368,7 +368,7 @@ def test_a_job_may_not_silently_replace_an_existing_model(tmp_path: Path) -> Non
 
 
 def test_job_queue_is_capped_and_record_and_planner_calls_are_paged(tmp_path: Path) -> None:
-    from hybrid_agent.planner.protocol import PlannerCall
+    from hybrid_agent.contracts import PlannerCall
 
     settings = server_settings_for(tmp_path, max_queued_jobs=1, max_concurrent_jobs=1)
     store = open_store(settings)

@@ -11,6 +11,7 @@ import pytest
 import torch
 from torch import nn
 
+from hybrid_agent.contracts import EpisodeDigest, FeatureStats, Finding, PlanningContext
 from hybrid_agent.envs import (
     PINBALL_NUDGE_ACTIONS,
     action_names,
@@ -19,14 +20,7 @@ from hybrid_agent.envs import (
     task_info,
 )
 from hybrid_agent.executor import Executor
-from hybrid_agent.planner import (
-    EpisodeDigest,
-    FeatureStats,
-    Finding,
-    PlanningContext,
-    RulesPlanner,
-    strategy_problems,
-)
+from hybrid_agent.planner import RulesPlanner, strategy_problems
 from hybrid_agent.planner.rules import (
     NUDGE_PENALTY,
     PINBALL_FLIP_Y,

@@ -25,7 +25,7 @@ from openai_stub import (  # noqa: F401  (openai_stub_fixture registers the `ope
 from pydantic import BaseModel
 
 from hybrid_agent.config import PlannerSettings
-from hybrid_agent.planner import (
+from hybrid_agent.contracts import (
     AdvanceRule,
     Analysis,
     Curriculum,
@@ -33,19 +33,18 @@ from hybrid_agent.planner import (
     EpisodeDigest,
     FeatureStats,
     Finding,
-    LLMPlanner,
     Planned,
     PlanningContext,
     RewardSpec,
     RewardTerm,
-    RulesPlanner,
     Strategy,
     Suggestion,
     TaskInfo,
+    schema_hash,
 )
+from hybrid_agent.planner import LLMPlanner, RulesPlanner
 from hybrid_agent.planner.feature_schema import narrow_to_features
 from hybrid_agent.planner.llm import retry_after_s
-from hybrid_agent.planner.schemas import schema_hash
 from hybrid_agent.planner.wire import to_wire, wire_schema
 
 PINBALL_ACTIONS = ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN", "UPFIRE", "RIGHTFIRE", "LEFTFIRE"]
@@ -698,12 +697,13 @@ def test_corrupt_cache_entry_is_a_miss(openai_stub: OpenAIStub, tmp_path: Path) 
 
 
 def test_planner_code_never_executes_or_unpickles_anything() -> None:
-    """A static guard: no eval/exec/compile/__import__ and no pickle anywhere in the planner."""
-    package = Path(__file__).resolve().parents[1] / "hybrid_agent" / "planner"
+    """A static guard: no eval/exec/compile/__import__ and no pickle anywhere in the planner
+    or in the contracts its answers are parsed into."""
+    root = Path(__file__).resolve().parents[1] / "hybrid_agent"
     banned_calls = {"eval", "exec", "compile", "__import__"}
     banned_modules = {"pickle", "marshal", "dill", "importlib"}
     offenders = []
-    for path in sorted(package.glob("*.py")):
+    for path in sorted([*root.glob("planner/*.py"), *root.glob("contracts/*.py")]):
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if isinstance(node, ast.Call) and getattr(node.func, "id", None) in banned_calls:
                 offenders.append(f"{path.name}:{node.lineno} call")

@@ -5,18 +5,21 @@ from __future__ import annotations
 import pytest
 
 from hybrid_agent.config import PlannerSettings
-from hybrid_agent.envs import task_info
-from hybrid_agent.executor.config import DQNConfig
-from hybrid_agent.planner import (
+from hybrid_agent.contracts import (
+    DEFAULT_TOTAL_STEPS,
     EpisodeDigest,
     Evidence,
     FeatureStats,
     Finding,
-    LLMPlanner,
     Planner,
     PlanningContext,
-    RulesPlanner,
     TaskInfo,
+)
+from hybrid_agent.envs import task_info
+from hybrid_agent.executor.config import DQNConfig
+from hybrid_agent.planner import (
+    LLMPlanner,
+    RulesPlanner,
     curriculum_problems,
     make_planner,
     reward_problems,
@@ -108,7 +111,7 @@ def test_curriculum_uses_only_overrides_the_task_allows(planner: RulesPlanner) -
     task = task_info("CartPole-v1").model_copy(update={"env_overrides": []})
     cur = planner.curriculum(task).value
     assert [s.name for s in cur.stages] == ["full"] and cur.stages[0].env_overrides == {}
-    assert cur.stages[0].budget_steps == 100_000  # the classic-control default budget
+    assert cur.stages[0].budget_steps == DEFAULT_TOTAL_STEPS["classic_control"]
 
 
 def test_rules_answers_are_deterministic(planner: RulesPlanner) -> None:

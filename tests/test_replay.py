@@ -6,8 +6,6 @@ full stacked obs and next_obs and computes n-step targets with plain loops.
 
 from __future__ import annotations
 
-import sys
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -393,47 +391,6 @@ def test_load_rejects_foreign_and_corrupt_files(tmp_path: Path) -> None:
     np.savez(reshaped, **{**arrays, "obs": np.zeros((2, 3), dtype=np.float32)})
     with pytest.raises(ValueError, match="'obs' has shape"):
         ReplayBuffer.load(reshaped)
-
-
-def test_sampling_while_another_thread_adds_never_sees_torn_or_stale_data() -> None:
-    """The learner may sample on one core while the actor adds on the other."""
-    rng = np.random.default_rng(8)
-    buffer = FrameReplayBuffer(capacity=23, frame_shape=FRAME, n_step=2, gamma=0.9, seed=4)
-    reference = Reference(capacity=23, n_step=2, gamma=0.9)
-    transitions = list(frame_episodes(rng, random_lengths(rng, 200)))
-    feed(buffer, reference, transitions[0])
-    feed(buffer, reference, transitions[1])  # an ended 1-step episode: sampleable at once
-
-    def act() -> None:
-        for transition in transitions[2:]:
-            feed(buffer, reference, transition)
-
-    # Sample for as long as the actor adds, and at least `min_samples` times: how many samples
-    # overlap the adds depends on the machine's load, so nothing is asserted about it; every
-    # sample taken, during the adds or after, must be right.
-    min_samples = 60
-    samples = []
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)  # interleave the threads as finely as the interpreter allows
-    try:
-        actor = threading.Thread(target=act)
-        actor.start()
-        while actor.is_alive() or len(samples) < min_samples:
-            samples.append(buffer.sample(8))
-        actor.join()
-    finally:
-        sys.setswitchinterval(switch)
-    # Random frames make every stack unique: find each sampled obs in the full log.
-    where = {t.obs.tobytes(): i for i, t in enumerate(reference.log)}
-    assert len(where) == len(reference.log) and len(samples) >= min_samples
-    for sample in samples:
-        for row in range(len(sample.actions)):
-            index = where[sample.obs[row].tobytes()]
-            expected_return, expected_discount, expected_next = reference.target(index)
-            assert sample.actions[row] == reference.log[index].action
-            np.testing.assert_array_equal(sample.next_obs[row], expected_next)
-            assert sample.returns[row] == pytest.approx(expected_return, rel=1e-5, abs=1e-5)
-            assert sample.discounts[row] == pytest.approx(expected_discount, rel=1e-6)
 
 
 def test_nbytes_of_full_size_frame_buffer_is_one_frame_per_transition() -> None:

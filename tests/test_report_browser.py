@@ -29,11 +29,17 @@ from PIL import Image
 from hybrid_agent.analysis.digest import digest
 from hybrid_agent.analysis.plots import report_plots
 from hybrid_agent.analysis.render_html import render_html
-from hybrid_agent.analysis.report import Report, build_report
-from hybrid_agent.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
-from hybrid_agent.planner.protocol import PlannerCall
+from hybrid_agent.analysis.report import build_report
+from hybrid_agent.contracts import (
+    STEP_ARRAYS,
+    Analysis,
+    EpisodeRecord,
+    PlannerCall,
+    Report,
+    Strategy,
+    StrategyChange,
+)
 from hybrid_agent.planner.rules import RulesPlanner
-from hybrid_agent.planner.schemas import Analysis, Strategy
 
 CHROMIUM_FLAGS = [
     "--headless",

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
+from hybrid_agent.contracts import RewardSpec, RewardTerm
 from hybrid_agent.envs import LifeLossInfo, RewardShapingWrapper, describer_for, make_env
-from hybrid_agent.planner.schemas import RewardSpec, RewardTerm
 
 # One scripted step: (reward, x after the step, lives after the step, terminated, truncated).
 Step = tuple[float, float, int, bool, bool]

@@ -13,7 +13,8 @@ from typing import Any
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from hybrid_agent.planner import (
+from hybrid_agent.contracts import (
+    MAX_REWARD_WEIGHT,
     AdvanceRule,
     Analysis,
     Curriculum,
@@ -27,8 +28,9 @@ from hybrid_agent.planner import (
     RewardTerm,
     Strategy,
     Suggestion,
+    answer_schema,
+    schema_hash,
 )
-from hybrid_agent.planner.schemas import MAX_REWARD_WEIGHT, answer_schema, schema_hash
 from hybrid_agent.planner.wire import WireError, from_wire, to_wire, wire_schema
 
 ANSWERS: list[type[BaseModel]] = [Strategy, RewardSpec, Curriculum, Analysis]
@@ -224,7 +226,7 @@ def test_schema_hash_is_stable_and_distinct() -> None:
     assert hashes == {m.__name__: schema_hash(m) for m in ANSWERS}
     # Same value in a fresh interpreter with another hash seed: nothing depends on set order.
     code = (
-        "import json; from hybrid_agent.planner.schemas import *; "
+        "import json; from hybrid_agent.contracts import *; "
         "print(json.dumps({m.__name__: schema_hash(m) for m in "
         "[Strategy, RewardSpec, Curriculum, Analysis]}))"
     )

@@ -14,9 +14,7 @@ from alembic.migration import MigrationContext
 from sqlalchemy import inspect, select
 
 from hybrid_agent.config import get_settings
-from hybrid_agent.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
-from hybrid_agent.planner.protocol import PlannerCall
-from hybrid_agent.planner.schemas import Strategy
+from hybrid_agent.contracts import STEP_ARRAYS, EpisodeRecord, PlannerCall, Strategy, StrategyChange
 from hybrid_agent.store import (
     Base,
     EpisodeRepository,

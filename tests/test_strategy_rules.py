@@ -8,9 +8,7 @@ import torch
 from pydantic import ValidationError
 from torch import nn
 
-from hybrid_agent.executor import Executor
-from hybrid_agent.planner.checks import strategy_problems
-from hybrid_agent.planner.schemas import (
+from hybrid_agent.contracts import (
     MAX_CONDITIONS,
     MAX_RULES,
     Condition,
@@ -18,6 +16,8 @@ from hybrid_agent.planner.schemas import (
     Strategy,
     StrategyRule,
 )
+from hybrid_agent.executor import Executor
+from hybrid_agent.planner.checks import strategy_problems
 
 NAMES = ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN"]
 FEATURES = ["ball_x", "ball_y", "tilted"]

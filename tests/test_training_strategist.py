@@ -12,10 +12,9 @@ import pytest
 from pydantic import ValidationError
 
 from hybrid_agent.config import Settings
+from hybrid_agent.contracts import Planned, PlannerCall, PlanningContext, Strategy
 from hybrid_agent.executor import DQN, load_config
-from hybrid_agent.planner.protocol import Planned, PlannerCall
 from hybrid_agent.planner.rules import RulesPlanner
-from hybrid_agent.planner.schemas import PlanningContext, Strategy
 from hybrid_agent.store import Store
 from hybrid_agent.store.jobs import JobRepository
 from hybrid_agent.training.spec import JobSpec
@@ -74,7 +73,7 @@ def test_the_strategy_decides_every_training_action(tmp_path: Path) -> None:
         strategist.close()
         dqn.close()
     arrays = replay_arrays(dqn, tmp_path / "replay.npz")
-    assert arrays["actions"].size == 300 and dqn.learner.n_updates > 0
+    assert arrays["actions"].size == 300 and dqn.update.n_updates > 0
     # epsilon is near 1 here: the random actions too come from the allowed ones only
     assert set(arrays["actions"].tolist()) == {dqn.action_names.index("LEFT")}
     # asked at each episode's start and every 4 steps of it, answered at once (sync)

@@ -1,4 +1,4 @@
-"""Learner-side transforms: value rescaling h, reward clip/scale, a lost life ending the return."""
+"""Update-side transforms: value rescaling h, reward clip/scale, a lost life ending the return."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from hybrid_agent.executor import DQNConfig
-from hybrid_agent.executor.learner import Learner
 from hybrid_agent.executor.networks import build_q_network
+from hybrid_agent.executor.update import DQNUpdate
 from hybrid_agent.executor.value_transform import h, h_inv, training_reward
 
 
@@ -29,10 +29,10 @@ def test_h_is_the_papers_function_and_increasing() -> None:
     assert float(h(torch.tensor(10_000.0))) == pytest.approx(109.0, abs=0.5)  # sqrt squashes
 
 
-def _learner(**fields: object) -> Learner:
+def _update(**fields: object) -> DQNUpdate:
     config = DQNConfig(network="mlp", hidden_sizes=[8], batch_size=4, buffer_size=16, **fields)
     torch.manual_seed(0)
-    return Learner(
+    return DQNUpdate(
         config=config,
         online=build_q_network(config, (3,), 2),
         target=build_q_network(config, (3,), 2),
@@ -43,10 +43,10 @@ def test_rescaled_targets_follow_the_formula() -> None:
     returns = torch.tensor([1.0, 100.0, -5.0, 0.0])
     discounts = torch.tensor([0.99**3, 0.0, 0.99, 0.99**3])
     next_q = torch.tensor([2.0, 50.0, -1.0, 7.0])
-    plain = _learner().targets(returns, discounts, next_q)
+    plain = _update().targets(returns, discounts, next_q)
     torch.testing.assert_close(plain, returns + discounts * next_q)
-    learner = _learner(value_rescale=True, value_rescale_eps=1e-3)
-    got = learner.targets(returns, discounts, next_q)
+    update = _update(value_rescale=True, value_rescale_eps=1e-3)
+    got = update.targets(returns, discounts, next_q)
     expected = h(returns + discounts * h_inv(next_q, 1e-3), 1e-3)
     torch.testing.assert_close(got, expected)
     # A terminated window (discount 0) bootstraps from nothing: h(R) exactly.

@@ -54,7 +54,7 @@ def test_updates_are_finite_and_logged(run: tuple[DQN, Path]) -> None:
         assert math.isfinite(record["train/loss"]) and math.isfinite(record["train/q_mean"])
         assert math.isfinite(record["train/grad_norm"])
     expected_updates = (STEPS - LEARNING_STARTS) // dqn.config.train_freq
-    assert dqn.learner.n_updates == expected_updates
+    assert dqn.update.n_updates == expected_updates
     assert records[-1]["train/n_updates"] == expected_updates
     assert records[-1]["time/total_timesteps"] == STEPS
     assert records[-1]["rollout/exploration_rate"] == pytest.approx(

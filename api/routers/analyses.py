@@ -22,7 +22,6 @@ from api.errors import ProblemError, field_error, not_found, problem_responses
 from api.validation import MAX_INDEX
 from hybrid_agent.analysis.render_html import CSP, render_html
 from hybrid_agent.analysis.render_markdown import render_markdown
-from hybrid_agent.analysis.report import Report
 from hybrid_agent.analysis.service import (
     AnalysisError,
     EpisodeSelection,
@@ -30,8 +29,7 @@ from hybrid_agent.analysis.service import (
     run_analysis,
 )
 from hybrid_agent.config import PlannerKind
-from hybrid_agent.planner.protocol import PlannerCall
-from hybrid_agent.planner.schemas import EpisodeDigest, Finding, Suggestion
+from hybrid_agent.contracts import EpisodeDigest, Finding, PlannerCall, Report, Suggestion
 from hybrid_agent.store.analyses import AnalysisRepository
 
 router = APIRouter(prefix="/v1/analyses", tags=["analyses"])

@@ -25,7 +25,7 @@ from api.deps import SettingsDep, StoreDep
 from api.errors import ProblemError, field_error, not_found, problem_responses, unprocessable
 from api.validation import MAX_INDEX
 from hybrid_agent.config import Settings
-from hybrid_agent.planner.protocol import PlannerCall
+from hybrid_agent.contracts import PlannerCall
 from hybrid_agent.store import JobEventRow, JobRow, ModelRegistry
 from hybrid_agent.store.jobs import TERMINAL, JobRepository
 from hybrid_agent.training.spec import JobSpec

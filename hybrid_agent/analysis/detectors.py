@@ -16,8 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hybrid_agent.episode import EpisodeRecord
-from hybrid_agent.planner.schemas import Evidence, Finding, Severity, Strategy
+from hybrid_agent.contracts import EpisodeRecord, Evidence, Finding, Severity, Strategy
 
 MAX_EVIDENCE = 20  # Finding.evidence bound in the schema
 

@@ -13,8 +13,7 @@ from hybrid_agent.analysis.detectors import (
     action_labels,
     run_detectors,
 )
-from hybrid_agent.episode import EpisodeRecord
-from hybrid_agent.planner.schemas import EpisodeDigest, FeatureStats
+from hybrid_agent.contracts import EpisodeDigest, EpisodeRecord, FeatureStats
 
 RECENT_REWARDS = 256  # EpisodeDigest.recent_rewards bound
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import io
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -19,17 +18,10 @@ from matplotlib.ticker import MaxNLocator
 
 from hybrid_agent.analysis.detectors import discounted_returns
 from hybrid_agent.analysis.digest import action_histogram
-from hybrid_agent.episode import EpisodeRecord
+from hybrid_agent.contracts import EpisodeRecord, Plot
 
 MAX_PLOTTED_EPISODES = 8  # more lines than this are unreadable
 DPI = 100
-
-
-@dataclass(frozen=True)
-class Plot:
-    name: str  # identifier, also the PNG's file stem
-    title: str
-    png: bytes
 
 
 def _png(fig: Figure) -> bytes:

@@ -11,12 +11,8 @@ import base64
 import json
 from html import escape
 
-from hybrid_agent.analysis.report import (
-    Report,
-    evidence_line,
-    overview_rows,
-    suggestion_payload,
-)
+from hybrid_agent.analysis.report import evidence_line, overview_rows, suggestion_payload
+from hybrid_agent.contracts import Report
 
 # Only inline styles and data: images; no scripts, no network, no frames, no forms.
 CSP = (

@@ -9,12 +9,8 @@ from __future__ import annotations
 import json
 import re
 
-from hybrid_agent.analysis.report import (
-    Report,
-    evidence_line,
-    overview_rows,
-    suggestion_payload,
-)
+from hybrid_agent.analysis.report import evidence_line, overview_rows, suggestion_payload
+from hybrid_agent.contracts import Report
 
 # Inline formatting characters; block syntax can't start because every line we emit begins
 # with our own marker (list item, quote, table cell).

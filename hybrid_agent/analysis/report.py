@@ -9,46 +9,22 @@ finding of a kind the detectors did not report (validated data, like everything 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from datetime import datetime
 from typing import Any
 
 from hybrid_agent.analysis.detectors import DEFAULT_THRESHOLDS, Thresholds
 from hybrid_agent.analysis.digest import digest
-from hybrid_agent.analysis.plots import Plot, report_plots
-from hybrid_agent.episode import EpisodeRecord
-from hybrid_agent.planner.protocol import Planner, PlannerCall
-from hybrid_agent.planner.schemas import Analysis, EpisodeDigest, Evidence, Finding, Suggestion
+from hybrid_agent.analysis.plots import report_plots
+from hybrid_agent.contracts import (
+    Analysis,
+    EpisodeRecord,
+    Evidence,
+    Finding,
+    Planner,
+    Report,
+    Suggestion,
+)
 
 MAX_FINDINGS = 50  # Analysis.findings bound
-
-
-@dataclass(frozen=True)
-class Report:
-    analysis: Analysis
-    digest: EpisodeDigest
-    planner_call: PlannerCall
-    plots: list[Plot] = field(default_factory=list)
-    id: str | None = None
-    created_at: datetime | None = None
-    baseline_episode_ids: list[str] = field(default_factory=list)
-
-    @property
-    def title(self) -> str:
-        return f"Failure analysis: {self.digest.env_id}"
-
-    def to_json(self) -> dict[str, Any]:
-        """The JSON form: the analysis (findings, suggestions, narrative), digest and call."""
-        return {
-            "id": self.id,
-            "created_at": self.created_at.isoformat() if self.created_at else None,
-            "episode_ids": list(self.digest.episode_ids),
-            "baseline_episode_ids": list(self.baseline_episode_ids),
-            **self.analysis.model_dump(mode="json"),
-            "digest": self.digest.model_dump(mode="json"),
-            "planner_call": self.planner_call.model_dump(mode="json"),
-            "plots": [p.name for p in self.plots],
-        }
 
 
 def combine(measured: Sequence[Finding], planned: Analysis) -> Analysis:

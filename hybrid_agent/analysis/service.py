@@ -13,11 +13,11 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from hybrid_agent.analysis.detectors import DEFAULT_THRESHOLDS, Thresholds
 from hybrid_agent.analysis.digest import same_env
-from hybrid_agent.analysis.report import Report, build_report
+from hybrid_agent.analysis.render_markdown import render_markdown
+from hybrid_agent.analysis.report import build_report
 from hybrid_agent.config import Settings
-from hybrid_agent.episode import EpisodeRecord
+from hybrid_agent.contracts import EpisodeRecord, Planner, Report
 from hybrid_agent.planner.factory import make_planner
-from hybrid_agent.planner.protocol import Planner
 from hybrid_agent.store.analyses import AnalysisRepository
 from hybrid_agent.store.db import Store
 from hybrid_agent.store.episodes import EpisodeRepository
@@ -131,7 +131,7 @@ def run_analysis(
         baseline_ids=base_ids,
         thresholds=thresholds,
     )
-    return AnalysisRepository(store).save(report)
+    return AnalysisRepository(store).save(report, markdown=render_markdown)
 
 
 @contextmanager

@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation, TimeLimit
 
+from hybrid_agent.contracts import RewardSpec, TaskInfo
 from hybrid_agent.envs.action_subset import PINBALL_NUDGE_ACTIONS, DropActions
 from hybrid_agent.envs.describers import describer_for
 from hybrid_agent.envs.families import (
@@ -21,7 +22,6 @@ from hybrid_agent.envs.fire_reset import FireOnReset
 from hybrid_agent.envs.life_loss import LifeLossInfo
 from hybrid_agent.envs.overrides import allowed_overrides, validate_overrides
 from hybrid_agent.envs.shaping import RewardShapingWrapper
-from hybrid_agent.planner.schemas import RewardSpec, TaskInfo
 
 STICKY_ACTIONS = 0.25  # ALE v5's default repeat_action_probability
 NOOP_MAX = 30

@@ -8,7 +8,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from hybrid_agent.planner.schemas import EnvFamily
+from hybrid_agent.contracts import EnvFamily
 
 
 @dataclass(frozen=True)

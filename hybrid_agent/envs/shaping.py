@@ -16,9 +16,9 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 from gymnasium.utils import RecordConstructorArgs
 
+from hybrid_agent.contracts import RewardSpec
 from hybrid_agent.envs.describers import Describer
 from hybrid_agent.envs.families import action_names
-from hybrid_agent.planner.schemas import RewardSpec
 
 
 class RewardShapingWrapper(gym.Wrapper[Any, Any, Any, Any], RecordConstructorArgs):

@@ -1,4 +1,4 @@
-"""The DQN executor: Q-networks, replay, learner, exploration, checkpoints, `Executor.act`.
+"""The DQN executor: Q-networks, replay, the DQN update, exploration, checkpoints, `Executor.act`.
 
 Acting (`Executor`, `load_executor`) is separate from learning (`DQN`), as in Tianshou; the
 training surface is SB3's (`learn`, `predict`, `save`, `load`).

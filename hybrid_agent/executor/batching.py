@@ -53,8 +53,8 @@ import numpy as np
 import numpy.typing as npt
 from torch import nn
 
+from hybrid_agent.contracts import Strategy
 from hybrid_agent.executor.executor import ActResult, PreparedAct, forward
-from hybrid_agent.planner.schemas import Strategy
 
 log = logging.getLogger(__name__)
 MAX_BATCH_LIMIT = 1024

@@ -31,17 +31,19 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from hybrid_agent import __version__
+from hybrid_agent.contracts import RewardSpec
+from hybrid_agent.contracts.checkpoint import (
+    CHECKPOINTS_DIR,
+    META_FILE,
+    MODEL_FILE,
+    STATE_META_FILE,
+    STEP_DIR_GLOB,
+)
 from hybrid_agent.executor.config import DQNConfig
 from hybrid_agent.executor.executor import Executor
 from hybrid_agent.executor.networks import QNetwork, build_q_network
-from hybrid_agent.planner.schemas import RewardSpec
 
 FORMAT_VERSION = 1
-MODEL_FILE = "model.safetensors"
-META_FILE = "meta.json"
-STATE_FILE = "state.safetensors"
-STATE_META_FILE = "state.json"
-REPLAY_FILE = "replay.npz"
 _MAX_JSON_BYTES = 4_000_000  # meta/state JSON is a few KB; refuse to parse anything huge
 
 PathLike = str | os.PathLike[str]
@@ -252,12 +254,10 @@ def load_executor(
 
 # --------------------------------------------------------------------------- resume state
 
-CHECKPOINTS_DIR = "checkpoints"
-
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
     """The newest periodic checkpoint that can resume a run, if any."""
-    candidates = sorted((run_dir / CHECKPOINTS_DIR).glob("step-*"))
+    candidates = sorted((run_dir / CHECKPOINTS_DIR).glob(STEP_DIR_GLOB))
     resumable = [c for c in candidates if (c / STATE_META_FILE).is_file()]
     return resumable[-1] if resumable else None
 

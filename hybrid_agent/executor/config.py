@@ -1,4 +1,4 @@
-"""`DQNConfig`: every knob of the executor's learner, bounded and described; presets; loading.
+"""`DQNConfig`: every knob of the executor's training, bounded and described; presets; loading.
 
 Field names follow Stable-Baselines3 where SB3 has the same knob (`learning_rate`,
 `buffer_size`, `train_freq`, `target_update_interval`, `exploration_final_eps` ...), so a
@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from hybrid_agent.planner.schemas import RewardSpec, RewardTerm
+from hybrid_agent.contracts import EnvFamily, RewardSpec, RewardTerm
 
 NetworkKind = Literal["mlp", "nature_cnn"]
 
@@ -27,7 +27,7 @@ class ConfigError(ValueError):
 
 
 class DQNConfig(BaseModel):
-    """Network, replay, learner, exploration, evaluation and speed settings of one DQN run."""
+    """Network, replay, update, exploration, evaluation and speed settings of one DQN run."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -281,6 +281,11 @@ PRESET_ENVS: dict[str, str] = {
 PRESET_ENV_OVERRIDES: dict[str, dict[str, bool | int | float | str]] = {
     "videopinball": {"nudge": 0}
 }
+
+
+def preset_for(family: EnvFamily) -> Literal["cartpole", "videopinball"]:
+    """The preset an env family trains with when none is named: its own env's recipe."""
+    return "videopinball" if family == "atari" else "cartpole"
 
 
 def get_preset(name: str) -> DQNConfig:

@@ -2,7 +2,7 @@
 
 The loop is CleanRL's: act (epsilon-greedy or Boltzmann through the `Executor`), step, store in
 the replay, and every `train_freq` steps after `learning_starts` run `gradient_steps` updates
-(`Learner.update`), then the target update when `target_update_interval` steps have passed.
+(`DQNUpdate.step`), then the target update when `target_update_interval` steps have passed.
 Evaluation runs on separate env instances with its own RNG, so how often one evaluates never
 changes the training trajectory: a run is a function of (config, env, seed) alone.
 A `Strategist` passed to `learn` puts a planner's strategy on the training actions.
@@ -22,13 +22,18 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from hybrid_agent.envs import action_names, make_env
-from hybrid_agent.executor.checkpoint import (
+from hybrid_agent.contracts import RewardSpec, Strategy
+from hybrid_agent.contracts.checkpoint import (
     CHECKPOINTS_DIR,
     MODEL_FILE,
     REPLAY_FILE,
     STATE_FILE,
     STATE_META_FILE,
+    STEP_DIR_GLOB,
+    step_dir_name,
+)
+from hybrid_agent.envs import action_names, make_env
+from hybrid_agent.executor.checkpoint import (
     CheckpointError,
     PathLike,
     TrainState,
@@ -44,13 +49,12 @@ from hybrid_agent.executor.config import DQNConfig
 from hybrid_agent.executor.evaluation import EpisodeResults, eval_epsilon, play_episodes
 from hybrid_agent.executor.executor import Executor
 from hybrid_agent.executor.exploration import Exploration, LinearSchedule
-from hybrid_agent.executor.learner import Learner, UpdateStats
 from hybrid_agent.executor.metrics import MetricsLogger, ProgressLine
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.executor.replay import Replay, load_replay, make_replay
 from hybrid_agent.executor.strategist import Strategist
+from hybrid_agent.executor.update import DQNUpdate, UpdateStats
 from hybrid_agent.executor.value_transform import training_reward
-from hybrid_agent.planner.schemas import RewardSpec, Strategy
 
 _RECENT_EPISODES = 100  # window of the rollout/* means, as in SB3
 _EVAL_SEED_OFFSET = 1_000_003  # eval envs never share a seed with the training env
@@ -104,7 +108,7 @@ class DQN:
         self.obs_dtype = np.dtype(space.dtype).name
         self.action_names = action_names(self.env)
         self.q_net = build_q_network(config, obs_shape, int(self.env.action_space.n))
-        self.learner = Learner(
+        self.update = DQNUpdate(
             config=config,
             online=self.q_net,
             target=build_q_network(config, obs_shape, int(self.env.action_space.n)),
@@ -229,10 +233,10 @@ class DQN:
 
     def _train_round(self) -> None:
         for _ in range(self.config.gradient_steps):
-            self._stats.add(*self.learner.update(self.replay.sample(self.config.batch_size)))
+            self._stats.add(*self.update.step(self.replay.sample(self.config.batch_size)))
         block = self.num_timesteps // self.config.target_update_interval
         if block != self._target_block:
-            self.learner.update_target()
+            self.update.update_target()
             self._target_block = block
 
     def _exploration(self) -> Exploration:
@@ -356,7 +360,7 @@ class DQN:
                 "rollout/ep_len_mean": self._recent_mean(2),
                 "rollout/exploration_rate": epsilon,
                 **self._last_stats,
-                "train/n_updates": self.learner.n_updates,
+                "train/n_updates": self.update.n_updates,
                 "time/fps": sps,
                 "time/total_timesteps": self.num_timesteps,
                 "time/episodes": self.episodes,
@@ -404,8 +408,8 @@ class DQN:
         )
 
     def _write_state(self, directory: Path) -> None:
-        tensors = {f"target.{k}": v for k, v in self.learner.target.state_dict().items()}
-        optimizer = self.learner.optimizer.state_dict()
+        tensors = {f"target.{k}": v for k, v in self.update.target.state_dict().items()}
+        optimizer = self.update.optimizer.state_dict()
         for index, values in optimizer["state"].items():
             tensors.update({f"optim.{index}.{name}": t for name, t in values.items()})
         tensors["rng.torch"] = torch.get_rng_state()
@@ -414,7 +418,7 @@ class DQN:
             seed=self.seed,
             num_timesteps=self.num_timesteps,
             episodes=self.episodes,
-            n_updates=self.learner.n_updates,
+            n_updates=self.update.n_updates,
             exploration_steps=self.exploration_steps,
             epsilon_floor=self.epsilon_floor,
             target_block=self._target_block,
@@ -459,7 +463,7 @@ class DQN:
                 f"match {meta.env_id}'s {list(dqn.q_net.obs_shape)} {dqn.action_names}"
             )
         load_weights(dqn.q_net, load_tensors(path / MODEL_FILE), path / MODEL_FILE)
-        dqn.learner.target.load_state_dict(dqn.q_net.state_dict())
+        dqn.update.target.load_state_dict(dqn.q_net.state_dict())
         dqn.num_timesteps = meta.steps_trained
         if state is not None:
             dqn._restore(path, state, meta.env_overrides, meta.reward_spec)
@@ -475,14 +479,14 @@ class DQN:
         tensors = load_tensors(path / STATE_FILE)
         prefix = "target."
         target = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-        load_weights(self.learner.target, target, path / STATE_FILE)
+        load_weights(self.update.target, target, path / STATE_FILE)
         optimizer_state: dict[int, dict[str, torch.Tensor]] = {}
         for key, tensor in tensors.items():
             if key.startswith("optim."):
                 _, index, name = key.split(".", 2)
                 optimizer_state.setdefault(int(index), {})[name] = tensor
         try:
-            self.learner.optimizer.load_state_dict(
+            self.update.optimizer.load_state_dict(
                 {"state": optimizer_state, "param_groups": state.optimizer_param_groups}
             )
             torch.set_rng_state(tensors["rng.torch"])
@@ -491,7 +495,7 @@ class DQN:
         self.executor.rng_state = state.acting_rng
         self.num_timesteps = state.num_timesteps
         self.episodes = state.episodes
-        self.learner.n_updates = state.n_updates
+        self.update.n_updates = state.n_updates
         self.exploration_steps = state.exploration_steps
         self._target_block = state.target_block
         self.last_eval_returns = state.last_eval_returns
@@ -514,8 +518,8 @@ class DQN:
         if self.run_dir is None:
             return
         root = self.run_dir / CHECKPOINTS_DIR
-        newest = self.save(root / f"step-{self.num_timesteps:010d}", include_state=True)
-        for older in root.glob("step-*"):
+        newest = self.save(root / step_dir_name(self.num_timesteps), include_state=True)
+        for older in root.glob(STEP_DIR_GLOB):
             if older != newest:
                 for name in (STATE_FILE, STATE_META_FILE, REPLAY_FILE):
                     (older / name).unlink(missing_ok=True)

@@ -9,10 +9,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from hybrid_agent.contracts import Strategy
 from hybrid_agent.envs import env_family
 from hybrid_agent.executor.config import DQNConfig
 from hybrid_agent.executor.executor import Executor
-from hybrid_agent.planner.schemas import Strategy
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
-from hybrid_agent.planner.schemas import Strategy, StrategyRule
+from hybrid_agent.contracts import Strategy, StrategyRule
 
 _PLAN_CACHE_SIZE = 64
 # Relative floor on the Q range: a +1 bias then wins strictly even where Q-values tie, at any
@@ -68,7 +68,7 @@ class ActResult:
     epsilon: float  # the exploration probability that applied to this step
     explored: bool  # the action was drawn at random (or sampled off the argmax, Boltzmann)
     # The greedy action under the first rule that held (whatever was taken), -1 when none
-    # held: the label of the learner's guide margin (DQNConfig.guide_margin).
+    # held: the label of the update's guide margin (DQNConfig.guide_margin).
     guide: int = -1
 
 

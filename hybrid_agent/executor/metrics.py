@@ -4,7 +4,7 @@ Scalar names follow SB3/CleanRL (`rollout/ep_rew_mean`, `train/loss`, `eval/mean
 `time/fps` ...). `rollout/ep_rew_mean` is always the game's raw return; the shaped return is
 `rollout/ep_shaped_rew_mean` (ARCHITECTURE.md rule 5).
 
-Lives in `executor` (not `training`) because the learner writes it and docs/ARCHITECTURE.md
+Lives in `executor` (not `training`) because `DQN.learn` writes it and docs/ARCHITECTURE.md
 keeps `executor` free of imports from `training`.
 """
 

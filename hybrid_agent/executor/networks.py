@@ -5,8 +5,8 @@ network (so the replay and the acting path never make float copies of frames), f
 pass through.
 
 Precision with `bf16` (CNN only; the CPU has AMX): the convolutions always run under bfloat16
-autocast; the hidden fully connected layers follow the caller's autocast, which the learner
-turns on for its update (mixed-precision training) and acting leaves off (at batch 1, casting
+autocast; the hidden fully connected layers follow the caller's autocast, which `DQNUpdate`
+turns on for its step (mixed-precision training) and acting leaves off (at batch 1, casting
 the 3136x512 weight would cost more than the bf16 matmul saves). The Q heads always run in
 float32, so Q-values and the loss keep float32 precision: Video Pinball's Q-values reach the
 thousands, where bfloat16's 8-bit mantissa would swamp the TD error.

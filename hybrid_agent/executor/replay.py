@@ -17,7 +17,7 @@ reset the env mid-episode, e.g. on resume), the previous transition is marked tr
 `next_obs` is a real observation, so bootstrapping from it is exactly right, and no window ever
 spans two episodes.
 
-`add`, `sample` and `save` hold a lock, so an actor thread may add while a learner samples.
+One thread adds, samples and saves (`DQN.learn`); nothing here is locked.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -64,7 +63,7 @@ class ReplaySample:
 
 @runtime_checkable
 class Replay(Protocol):
-    """What the learner needs from a replay buffer, whichever layout stores the data."""
+    """What the update needs from a replay buffer, whichever layout stores the data."""
 
     @property
     def capacity(self) -> int: ...
@@ -135,7 +134,6 @@ class _TransitionRing(ABC):
         self._n_step = int(n_step)
         self._gamma = float(gamma)
         self._rng = np.random.default_rng(seed)
-        self._lock = threading.Lock()  # add/sample/save from an actor and a learner thread
         self._actions = np.empty(self._capacity, dtype=np.int64)
         self._rewards = np.empty(self._capacity, dtype=np.float32)
         self._terminated = np.empty(self._capacity, dtype=np.bool_)
@@ -180,22 +178,20 @@ class _TransitionRing(ABC):
     ) -> None:
         """Store one env step; `next_obs` is the step's own observation, even on truncation.
 
-        `guide`: the action a strategy rule chose at `obs` (-1: none held), for the learner's
-        guide margin. Safe to call from an acting thread while another thread samples.
+        `guide`: the action a strategy rule chose at `obs` (-1: none held), for the update's
+        guide margin.
         """
         _require(
             -1 <= guide < np.iinfo(np.int16).max, "guide", f"must be -1 or an action, got {guide}"
         )
-        with self._lock:
-            self._add(obs, action, reward, next_obs, terminated, truncated)
-            self._guides[(self._count - 1) % self._capacity] = guide
+        self._add(obs, action, reward, next_obs, terminated, truncated)
+        self._guides[(self._count - 1) % self._capacity] = guide
 
     def sample(self, batch_size: int) -> ReplaySample:
         """Draw `batch_size` complete n-step windows uniformly, with replacement."""
         _require(int(batch_size) >= 1, "batch_size", f"must be >= 1, got {batch_size}")
-        with self._lock:
-            sample = self._sample(int(batch_size))
-            guides = self._guides[sample.indices].astype(np.int64)
+        sample = self._sample(int(batch_size))
+        guides = self._guides[sample.indices].astype(np.int64)
         return replace(sample, guides=guides)
 
     @abstractmethod
@@ -309,7 +305,7 @@ class _TransitionRing(ABC):
         }
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
         try:
-            with os.fdopen(fd, "wb") as file, self._lock:
+            with os.fdopen(fd, "wb") as file:
                 meta["counters"] = self._counters()
                 meta["rng_state"] = self._rng.bit_generator.state
                 arrays: dict[str, Any] = {

@@ -14,7 +14,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-from hybrid_agent.planner.schemas import Strategy
+from hybrid_agent.contracts import Strategy
 
 
 class Strategist(Protocol):

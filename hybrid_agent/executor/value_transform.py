@@ -1,4 +1,4 @@
-"""Learner-side transforms of rewards and values; the reported game score never sees them.
+"""Update-side transforms of rewards and values; the reported game score never sees them.
 
 - Reward clipping and scaling (Nature DQN clips each step's reward to [-1, 1]) change what the
   replay stores, so they apply per step, before the n-step sums.

@@ -1,58 +1,70 @@
-"""Planner contracts and backends. Answers are data, validated and bounded; never code."""
+"""Planners: the offline rules, the LLM backend, the factory that picks one by kind.
 
-from hybrid_agent.planner.cache import ReplyCache
-from hybrid_agent.planner.checks import (
-    analysis_problems,
-    curriculum_problems,
-    reward_problems,
-    strategy_problems,
-)
-from hybrid_agent.planner.factory import PLANNER_KINDS, make_planner
-from hybrid_agent.planner.llm import LLMPlanner
-from hybrid_agent.planner.protocol import Planned, Planner, PlannerCall
-from hybrid_agent.planner.rules import RulesPlanner
-from hybrid_agent.planner.schemas import (
-    AdvanceRule,
-    Analysis,
-    Curriculum,
-    CurriculumStage,
-    EpisodeDigest,
-    Evidence,
-    FeatureStats,
-    Finding,
-    PlanningContext,
-    RewardSpec,
-    RewardTerm,
-    Strategy,
-    Suggestion,
-    TaskInfo,
-)
+What they answer and are given (Strategy, RewardSpec, PlanningContext, the Planner protocol ...)
+is in :mod:`hybrid_agent.contracts`. The backends load on first use (PEP 562): importing one
+planner module, or a contract, never loads the LLM backend's httpx and the settings.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from hybrid_agent.planner.cache import ReplyCache
+    from hybrid_agent.planner.checks import (
+        analysis_problems,
+        curriculum_problems,
+        reward_problems,
+        strategy_problems,
+    )
+    from hybrid_agent.planner.factory import PLANNER_KINDS, make_planner
+    from hybrid_agent.planner.llm import LLMPlanner
+    from hybrid_agent.planner.rules import RulesPlanner
 
 __all__ = [
     "PLANNER_KINDS",
-    "AdvanceRule",
-    "Analysis",
-    "Curriculum",
-    "CurriculumStage",
-    "EpisodeDigest",
-    "Evidence",
-    "FeatureStats",
-    "Finding",
     "LLMPlanner",
-    "Planned",
-    "Planner",
-    "PlannerCall",
-    "PlanningContext",
     "ReplyCache",
-    "RewardSpec",
-    "RewardTerm",
     "RulesPlanner",
-    "Strategy",
-    "Suggestion",
-    "TaskInfo",
     "analysis_problems",
     "curriculum_problems",
     "make_planner",
     "reward_problems",
     "strategy_problems",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    value = _load(name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def _load(name: str) -> Any:
+    # Plain imports, one per module, rather than importlib by name: the planner package never
+    # imports a module by a computed name (tests/test_planner_llm.py guards that).
+    if name in ("PLANNER_KINDS", "make_planner"):
+        from hybrid_agent.planner import factory
+
+        return getattr(factory, name)
+    if name in ("analysis_problems", "curriculum_problems", "reward_problems", "strategy_problems"):
+        from hybrid_agent.planner import checks
+
+        return getattr(checks, name)
+    if name == "LLMPlanner":
+        from hybrid_agent.planner.llm import LLMPlanner
+
+        return LLMPlanner
+    if name == "ReplyCache":
+        from hybrid_agent.planner.cache import ReplyCache
+
+        return ReplyCache
+    if name == "RulesPlanner":
+        from hybrid_agent.planner.rules import RulesPlanner
+
+        return RulesPlanner
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])

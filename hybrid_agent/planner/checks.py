@@ -8,7 +8,7 @@ env overrides a curriculum may use, the step budget. Each returns human-readable
 
 from __future__ import annotations
 
-from hybrid_agent.planner.schemas import (
+from hybrid_agent.contracts import (
     Analysis,
     Curriculum,
     EpisodeDigest,

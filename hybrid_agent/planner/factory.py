@@ -6,8 +6,8 @@ from pathlib import Path
 from typing import get_args
 
 from hybrid_agent.config import PlannerKind, PlannerSettings
+from hybrid_agent.contracts import Planner
 from hybrid_agent.planner.llm import LLMPlanner
-from hybrid_agent.planner.protocol import Planner
 from hybrid_agent.planner.rules import RulesPlanner
 
 PLANNER_KINDS: tuple[str, ...] = get_args(PlannerKind)

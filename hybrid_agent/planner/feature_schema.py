@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from hybrid_agent.planner.schemas import PlanningContext
+from hybrid_agent.contracts import PlanningContext
 
 
 def _feature_node(schema: dict[str, Any]) -> dict[str, Any] | None:

@@ -46,6 +46,21 @@ import httpx
 from pydantic import BaseModel, ValidationError
 
 from hybrid_agent.config import PlannerSettings, redact
+from hybrid_agent.contracts import (
+    Analysis,
+    Capability,
+    Curriculum,
+    EpisodeDigest,
+    Outcome,
+    Planned,
+    PlannerCall,
+    PlanningContext,
+    RewardSpec,
+    Stopwatch,
+    Strategy,
+    TaskInfo,
+    schema_hash,
+)
 from hybrid_agent.planner import prompts
 from hybrid_agent.planner.cache import ReplyCache, cache_key
 from hybrid_agent.planner.checks import (
@@ -55,18 +70,7 @@ from hybrid_agent.planner.checks import (
     strategy_problems,
 )
 from hybrid_agent.planner.feature_schema import narrow_to_features
-from hybrid_agent.planner.protocol import Capability, Outcome, Planned, PlannerCall, Stopwatch
 from hybrid_agent.planner.rules import RulesPlanner
-from hybrid_agent.planner.schemas import (
-    Analysis,
-    Curriculum,
-    EpisodeDigest,
-    PlanningContext,
-    RewardSpec,
-    Strategy,
-    TaskInfo,
-    schema_hash,
-)
 from hybrid_agent.planner.wire import WireError, from_wire, wire_schema
 
 log = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from hybrid_agent.planner.schemas import (
+from hybrid_agent.contracts import (
     Analysis,
     Curriculum,
     EpisodeDigest,

@@ -26,17 +26,21 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from hybrid_agent.planner.protocol import Capability, Planned, PlannerCall, Stopwatch
-from hybrid_agent.planner.schemas import (
+from hybrid_agent.contracts import (
+    DEFAULT_TOTAL_STEPS,
     AdvanceRule,
     Analysis,
+    Capability,
     Condition,
     Curriculum,
     CurriculumStage,
     EpisodeDigest,
+    Planned,
+    PlannerCall,
     PlanningContext,
     RewardSpec,
     RewardTerm,
+    Stopwatch,
     Strategy,
     StrategyRule,
     Suggestion,
@@ -45,7 +49,6 @@ from hybrid_agent.planner.schemas import (
 
 LIFE_LOST_PENALTY = -100.0  # the seed study's best setting for Video Pinball
 PINBALL_REST = (149.0, 132.0)  # ball position while it waits on the plunger
-PINBALL_LOW_Y = 160.0
 PINBALL_MID_X = 80.0
 LAUNCH_HORIZON = 16
 DEFAULT_HORIZON = 100
@@ -67,8 +70,6 @@ PINBALL_RULE_FEATURES = ("ball_x", "ball_y", "ball_vy", "ball_on_plunger")
 # non-linear terms, which the reward vocabulary deliberately doesn't have. Weight 10 makes one
 # step's shaping (|dx| <= 0.07) comparable to the -1 step reward without drowning it.
 MOUNTAINCAR_POSITION_WEIGHT = 10.0
-
-DEFAULT_TOTAL_STEPS = {"atari": 1_000_000, "classic_control": 100_000}
 
 # Names of DQN hyperparameters used in suggestions (hybrid_agent.executor.DQNConfig fields,
 # named as in Stable-Baselines3).

@@ -10,15 +10,12 @@ stored whole or not at all.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import func, select
 
-from hybrid_agent.analysis.plots import Plot
-from hybrid_agent.analysis.render_markdown import render_markdown
-from hybrid_agent.analysis.report import Report
-from hybrid_agent.planner.protocol import PlannerCall
-from hybrid_agent.planner.schemas import Analysis, EpisodeDigest
+from hybrid_agent.contracts import Analysis, EpisodeDigest, PlannerCall, Plot, Report
 from hybrid_agent.store.db import Store
 from hybrid_agent.store.models import AnalysisRow, new_id, utcnow
 
@@ -30,8 +27,12 @@ class AnalysisRepository:
     def __init__(self, store: Store) -> None:
         self.store = store
 
-    def save(self, report: Report) -> Report:
-        """Store ``report`` under a new id; return it with its id and creation time."""
+    def save(self, report: Report, *, markdown: Callable[[Report], str]) -> Report:
+        """Store ``report`` under a new id; return it with its id and creation time.
+
+        ``markdown`` renders the text kept in the row, from the report as saved (id and time
+        set); the caller passes the renderer because rendering belongs to the analysis layer.
+        """
         report_id, created = new_id(), utcnow()
         saved = Report(
             analysis=report.analysis,
@@ -63,7 +64,7 @@ class AnalysisRepository:
                         planner=report.planner_call.backend,
                         analysis=report.analysis.model_dump(mode="json"),
                         digest=report.digest.model_dump(mode="json"),
-                        markdown=render_markdown(saved),
+                        markdown=markdown(saved),
                     )
                 )
         except BaseException:

@@ -20,9 +20,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import func, select, update
 
-from hybrid_agent.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
-from hybrid_agent.planner.protocol import PlannerCall
-from hybrid_agent.planner.schemas import Strategy
+from hybrid_agent.contracts import STEP_ARRAYS, EpisodeRecord, PlannerCall, Strategy, StrategyChange
 from hybrid_agent.store.artifacts import read_npz, write_npz
 from hybrid_agent.store.db import Store
 from hybrid_agent.store.models import (

@@ -24,7 +24,7 @@ from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from hybrid_agent.planner.protocol import PlannerCall
+from hybrid_agent.contracts import PlannerCall
 from hybrid_agent.store.db import Store
 from hybrid_agent.store.episodes import planner_call_from_row, planner_call_row
 from hybrid_agent.store.models import JobEventRow, JobRow, PlannerCallRow, utcnow

@@ -29,9 +29,6 @@ from sqlalchemy import (
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-EPISODE_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
-JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
-
 
 def utcnow() -> datetime:
     return datetime.now(UTC)

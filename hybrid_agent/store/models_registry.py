@@ -15,6 +15,7 @@ from typing import Any
 
 from sqlalchemy import select
 
+from hybrid_agent.contracts.checkpoint import META_FILE
 from hybrid_agent.store.db import Store
 from hybrid_agent.store.models import ModelRow, utcnow
 
@@ -30,7 +31,7 @@ def _no_constant(name: str) -> Any:
 
 def read_meta(path: Path) -> dict[str, Any]:
     """The ``meta.json`` of a checkpoint directory, as a dict (``ValueError`` if unusable)."""
-    meta_file = path / "meta.json"
+    meta_file = path / META_FILE
     try:
         if meta_file.stat().st_size > MAX_META_BYTES:
             raise ValueError(f"larger than {MAX_META_BYTES} bytes")

@@ -1,7 +1,7 @@
 """The curriculum runner: stages in order, each until its advance rule holds or its budget is spent.
 
 A plain training job is a curriculum of one stage, so every job runs through this one loop. The
-runner owns no I/O: it drives a :class:`Learner` (the DQN, behind a small adapter) and reports to
+runner owns no I/O: it drives a :class:`Trainee` (the DQN, behind a small adapter) and reports to
 a :class:`JobSink` (the store, in a worker; a list, in tests). What a resumed job needs besides
 the weights is :class:`RunnerState`, written as JSON next to every checkpoint.
 
@@ -19,7 +19,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-from hybrid_agent.planner.schemas import CurriculumMetric, CurriculumStage, RewardSpec
+from hybrid_agent.contracts import CurriculumMetric, CurriculumStage, RewardSpec
+from hybrid_agent.contracts.checkpoint import STEP_DIR_GLOB, step_dir_name
 
 RUNNER_STATE_FILE = "runner.json"
 KEEP_CHECKPOINTS = 2  # the newest may be half-registered when a worker dies; keep one before it
@@ -30,7 +31,7 @@ Outcome = Literal["completed", "cancelled", "interrupted"]
 
 
 class Progress(Protocol):
-    """What the learner's callback reports (``hybrid_agent.executor.TrainProgress``)."""
+    """What the trainee's callback reports (``hybrid_agent.executor.TrainProgress``)."""
 
     step: int
     episodes: int
@@ -41,7 +42,7 @@ class Progress(Protocol):
     q_mean: float | None
 
 
-class Learner(Protocol):
+class Trainee(Protocol):
     """The part of the DQN the runner drives."""
 
     @property
@@ -99,7 +100,7 @@ class Reviser(Protocol):
     """Between stages, may replace the remaining stages (e.g. from a failure analysis)."""
 
     def revise(
-        self, *, learner: Learner, done: list[CurriculumStage], remaining: list[CurriculumStage]
+        self, *, trainee: Trainee, done: list[CurriculumStage], remaining: list[CurriculumStage]
     ) -> Revision | None:
         """``done``: the stages run so far, the one just finished last."""
 
@@ -115,7 +116,7 @@ class RunnerState:
     history: dict[str, list[float]] = field(default_factory=dict)  # this stage's measurements
     transitions: list[dict[str, Any]] = field(default_factory=list)
     last_eval: list[float] | None = None
-    train_mean_return: float | None = None  # latest from the learner's progress
+    train_mean_return: float | None = None  # latest from the trainee's progress
     revisions: int = 0
 
     def to_json(self) -> str:
@@ -151,7 +152,7 @@ class CurriculumRunner:
     def __init__(
         self,
         *,
-        learner: Learner,
+        trainee: Trainee,
         state: RunnerState,
         sink: JobSink,
         total_steps: int,
@@ -163,7 +164,7 @@ class CurriculumRunner:
         seed: int,
         reviser: Reviser | None = None,
     ) -> None:
-        self.learner = learner
+        self.trainee = trainee
         self.state = state
         self.sink = sink
         self.total_steps = total_steps
@@ -192,8 +193,8 @@ class CurriculumRunner:
                 _next_mark(st.step, self.checkpoint_every),
             )
             if target > st.step:  # == when resumed from a checkpoint taken at a chunk's end
-                self.learner.learn(target - st.step, callback=self._on_progress)
-                st.step = self.learner.steps
+                self.trainee.learn(target - st.step, callback=self._on_progress)
+                st.step = self.trainee.steps
             if self._stop is not None:
                 path = self._save_checkpoint()
                 outcome: Outcome = "cancelled" if self._stop == "cancel" else "interrupted"
@@ -241,7 +242,7 @@ class CurriculumRunner:
     def _enter_stage(self, *, announce: bool = True) -> None:
         st = self.state
         stage = st.stages[st.stage_index]
-        self.learner.set_stage(
+        self.trainee.set_stage(
             env_overrides=dict(stage.env_overrides),
             reward_spec=stage.reward or RewardSpec(),
             epsilon=stage.epsilon,
@@ -256,7 +257,7 @@ class CurriculumRunner:
     def _evaluate(self, stage: CurriculumStage) -> dict[str, Any] | None:
         """Measure, record, and say why to advance if the stage's rule now holds."""
         st = self.state
-        result = self.learner.evaluate(
+        result = self.trainee.evaluate(
             self.eval_episodes,
             epsilon=self.eval_epsilon,
             seed=(self.seed * 1_000_003 + st.step) % 2**31,  # same episodes when re-run
@@ -316,7 +317,7 @@ class CurriculumRunner:
             st.stage_index = len(st.stages)
         elif self.reviser is not None and st.stage_index < len(st.stages):
             revision = self.reviser.revise(
-                learner=self.learner,
+                trainee=self.trainee,
                 done=st.stages[: st.stage_index],
                 remaining=st.stages[st.stage_index :],
             )
@@ -356,19 +357,19 @@ class CurriculumRunner:
     def _save_checkpoint(self) -> Path:
         """Write weights + state + runner state to a temp dir, then rename it into place."""
         step = self.state.step
-        final = self.checkpoint_dir / f"step_{step:010d}"
+        final = self.checkpoint_dir / step_dir_name(step)
         if final == self._checkpoint:
             return final
-        tmp = self.checkpoint_dir / f".tmp_step_{step:010d}"
+        tmp = self.checkpoint_dir / f".tmp-{final.name}"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.parent.mkdir(parents=True, exist_ok=True)
-        self.learner.save(tmp)
+        self.trainee.save(tmp)
         (tmp / RUNNER_STATE_FILE).write_text(self.state.to_json())
         shutil.rmtree(final, ignore_errors=True)
         tmp.rename(final)
         self.sink.checkpointed(final, step)
         self._checkpoint = final
         self.sink.event("checkpoint", step, {"path": str(final)})
-        for old in sorted(self.checkpoint_dir.glob("step_*"))[:-KEEP_CHECKPOINTS]:
+        for old in sorted(self.checkpoint_dir.glob(STEP_DIR_GLOB))[:-KEEP_CHECKPOINTS]:
             shutil.rmtree(old, ignore_errors=True)
         return final

@@ -43,10 +43,10 @@ def wanted(args: argparse.Namespace) -> bool:
 def spec_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """A JobSpec body from the train command's flags, layered as ``train`` layers them:
     the preset, then the config file's fields, then each ``--set`` (validated by JobSpec)."""
+    from hybrid_agent.contracts import DEFAULT_TOTAL_STEPS
     from hybrid_agent.envs import env_family
     from hybrid_agent.executor import PRESET_ENVS, parse_assignments
     from hybrid_agent.executor.config import read_config_file
-    from hybrid_agent.training.train_command import DEFAULT_TOTAL_STEPS
 
     config = read_config_file(args.config) if args.config is not None else {}
     preset = args.preset or config.pop("preset", None)

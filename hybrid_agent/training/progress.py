@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hybrid_agent.planner.protocol import PlannerCall
+from hybrid_agent.contracts import PlannerCall
 from hybrid_agent.store.jobs import JobRepository
 from hybrid_agent.training.curriculum import StopReason
 

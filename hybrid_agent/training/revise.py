@@ -1,7 +1,7 @@
 """Between curriculum stages: a failure analysis of the last stage, and the planner's revision.
 
-The learner plays a few greedy episodes under the finished stage's overrides; the analysis
-detectors digest them; the planner answers with an :class:`~hybrid_agent.planner.schemas.Analysis`
+The trainee plays a few greedy episodes under the finished stage's overrides; the analysis
+detectors digest them; the planner answers with an :class:`~hybrid_agent.contracts.Analysis`
 whose suggestions are structured data. :func:`apply_suggestions` applies the ones a running job
 can take — a new list of remaining stages, a reward spec for the next stage, an exploration
 floor — after the same env checks a submitted spec gets, and records why it skipped the rest.
@@ -12,10 +12,15 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from hybrid_agent.episode import EpisodeRecord
-from hybrid_agent.planner.protocol import Planner, PlannerCall
-from hybrid_agent.planner.schemas import Analysis, CurriculumStage, Suggestion
-from hybrid_agent.training.curriculum import Learner, Revision
+from hybrid_agent.contracts import (
+    Analysis,
+    CurriculumStage,
+    EpisodeRecord,
+    Planner,
+    PlannerCall,
+    Suggestion,
+)
+from hybrid_agent.training.curriculum import Revision, Trainee
 from hybrid_agent.training.spec import curriculum_problems, describe, reward_problems
 
 # Hyperparameter suggestions that map onto a stage: the end of the epsilon schedule becomes the
@@ -92,7 +97,7 @@ class PlannerReviser:
     def revise(
         self,
         *,
-        learner: Learner,
+        trainee: Trainee,
         done: list[CurriculumStage],
         remaining: list[CurriculumStage],
     ) -> Revision:

@@ -20,7 +20,8 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from hybrid_agent.executor.checkpoint import MODEL_FILE, read_meta, write_json
+from hybrid_agent.contracts.checkpoint import META_FILE, MODEL_FILE
+from hybrid_agent.executor.checkpoint import read_meta, write_json
 from hybrid_agent.store.models_registry import MODEL_NAME, SHIPPED_MODELS_DIR
 
 MAX_SHIPPED_BYTES = 8 * 1024 * 1024
@@ -59,7 +60,7 @@ def ship(
     staging.chmod(0o755)  # mkdtemp makes it private; a shipped model is read by every user
     try:
         shutil.copyfile(weights, staging / MODEL_FILE)
-        write_json(staging / "meta.json", updated.model_dump(mode="json"))
+        write_json(staging / META_FILE, updated.model_dump(mode="json"))
         if target.exists():
             shutil.rmtree(target)
         staging.rename(target)

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from hybrid_agent.config import PlannerKind
-from hybrid_agent.planner.schemas import Curriculum, Name, RewardSpec, TaskInfo
+from hybrid_agent.contracts import Curriculum, Name, RewardSpec, TaskInfo
 
 if TYPE_CHECKING:
     from hybrid_agent.executor.config import DQNConfig
@@ -139,7 +139,9 @@ class JobSpec(BaseModel):
     def effective_preset(self) -> PresetName:
         if self.preset is not None:
             return self.preset
-        return "videopinball" if task_for(self.env_id).family == "atari" else "cartpole"
+        from hybrid_agent.executor.config import preset_for
+
+        return preset_for(task_for(self.env_id).family)
 
     def dqn_config(self) -> DQNConfig:
         """The preset's config with ``config`` applied (already validated)."""

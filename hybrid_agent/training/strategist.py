@@ -18,10 +18,9 @@ import gymnasium as gym
 import numpy as np
 
 from hybrid_agent.agent import HybridAgent, PlannerMode, Planning
+from hybrid_agent.contracts import Planner, PlannerCall, PlanningContext, PlanningEvent, Strategy
 from hybrid_agent.envs import describer_for
 from hybrid_agent.executor.dqn import DQN
-from hybrid_agent.planner.protocol import Planner, PlannerCall
-from hybrid_agent.planner.schemas import PlanningContext, PlanningEvent, Strategy
 
 
 class PlanningStrategist:

@@ -22,7 +22,6 @@ from hybrid_agent.training import job_command
 
 HELP = "Train a DQN executor (presets: cartpole, videopinball)."
 RUN_FILE = "run.json"
-DEFAULT_TOTAL_STEPS = {"atari": 1_000_000, "classic_control": 50_000}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -91,9 +90,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
+    from hybrid_agent.contracts import DEFAULT_TOTAL_STEPS
     from hybrid_agent.envs import env_family
     from hybrid_agent.executor import DQN, PRESET_ENVS, load_config, parse_assignments
-    from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES, read_config_file
+    from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES, preset_for, read_config_file
 
     # Layers, later wins: preset (--preset, else the file's "preset", else by env family),
     # then the file's fields, then each --set.
@@ -103,7 +103,7 @@ def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
     if env_id is None:
         raise ValueError("--env: give an env id or a --preset")
     family = env_family(env_id)
-    preset = args.preset or file_preset or ("videopinball" if family == "atari" else "cartpole")
+    preset = args.preset or file_preset or preset_for(family)
     values: dict[str, Any] = {"preset": preset, **file_values}
     config = load_config(values, **parse_assignments(args.assignments))
     total = args.total_steps or DEFAULT_TOTAL_STEPS[family]
@@ -138,10 +138,11 @@ def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
 
 
 def _resumed(args: argparse.Namespace) -> tuple[Any, int, Path]:
+    from hybrid_agent.contracts.checkpoint import META_FILE
     from hybrid_agent.executor import DQN, CheckpointError, latest_checkpoint
 
     source: Path = args.resume
-    if (source / "meta.json").is_file():
+    if (source / META_FILE).is_file():
         checkpoint, run_dir = source, source.parent.parent
     else:
         found = latest_checkpoint(source)

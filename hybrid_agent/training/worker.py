@@ -4,7 +4,7 @@ The entry point :func:`main` takes only strings (job id, attempt, settings as JS
 store itself and reads the job's spec from it, so the same function runs in a spawned process
 or on a Ray node that shares the database. :func:`run_job` does the work and is what tests call
 in-process: plan the stages (asking the planner where the spec says ``planner``), build or
-resume the learner, run the curriculum, and finish the job — registering the executor in the
+resume the trainee, run the curriculum, and finish the job — registering the executor in the
 model registry on success.
 """
 
@@ -22,16 +22,16 @@ from typing import Any
 from pydantic import SecretStr
 
 from hybrid_agent.config import Settings, redact
-from hybrid_agent.planner.protocol import Planner
-from hybrid_agent.planner.schemas import Curriculum, CurriculumStage, RewardSpec
+from hybrid_agent.contracts import Curriculum, CurriculumStage, Planner, RewardSpec
+from hybrid_agent.contracts.checkpoint import CHECKPOINTS_DIR
 from hybrid_agent.store import ModelRegistry, Store, open_store
 from hybrid_agent.store.jobs import JobRepository
 from hybrid_agent.training.curriculum import CurriculumRunner, Outcome, RunnerState, RunResult
-from hybrid_agent.training.learner import DQNLearner
 from hybrid_agent.training.progress import StoreSink
 from hybrid_agent.training.revise import PlannerReviser
 from hybrid_agent.training.spec import JobSpec, curriculum_problems, describe, task_for
 from hybrid_agent.training.strategist import PlanningStrategist
+from hybrid_agent.training.trainee import DQNTrainee
 
 log = logging.getLogger(__name__)
 MAX_ERROR_CHARS = 4000
@@ -127,34 +127,34 @@ def _run(
     run_dir = job_dir(settings, job_id)
     if checkpoint is not None and Path(checkpoint).is_dir():
         state = RunnerState.load(Path(checkpoint))
-        learner = DQNLearner.load(Path(checkpoint), run_dir=run_dir)
+        trainee = DQNTrainee.load(Path(checkpoint), run_dir=run_dir)
         sink.event("resumed", state.step, {"from_step": state.step, "checkpoint": checkpoint})
     else:
         if sink.attempt > 1:  # an earlier attempt died before its first checkpoint
             sink.event("resumed", 0, {"from_step": 0, "checkpoint": None})
         state = RunnerState(stages=plan_stages(spec, planner, sink))
-        learner = DQNLearner.create(spec, run_dir=run_dir)
-    checkpoints = run_dir / "checkpoints"
+        trainee = DQNTrainee.create(spec, run_dir=run_dir)
+    checkpoints = run_dir / CHECKPOINTS_DIR
     mine = checkpoints / f"attempt_{sink.attempt}"
     strategist: PlanningStrategist | None = None
     try:
-        strategist = _strategist(spec, settings, learner, planner, sink)
-        learner.strategist = strategist
-        result = _runner(spec, learner, state, sink, planner, mine).run()
+        strategist = _strategist(spec, settings, trainee, planner, sink)
+        trainee.strategist = strategist
+        result = _runner(spec, trainee, state, sink, planner, mine).run()
         if result.outcome == "completed":
-            learner.save_model(run_dir / "model")
+            trainee.save_model(run_dir / "model")
             for earlier in checkpoints.glob("attempt_*"):  # only the final checkpoint stays
                 if earlier != mine:
                     shutil.rmtree(earlier, ignore_errors=True)
     finally:
         if strategist is not None:
             strategist.close()
-        learner.close()
+        trainee.close()
     return result.outcome, result
 
 
 def _strategist(
-    spec: JobSpec, settings: Settings, learner: DQNLearner, planner: Planner, sink: StoreSink
+    spec: JobSpec, settings: Settings, trainee: DQNTrainee, planner: Planner, sink: StoreSink
 ) -> PlanningStrategist | None:
     """The spec's strategy planner on the training episodes, its calls recorded with the job."""
     from hybrid_agent.planner.factory import make_planner
@@ -167,7 +167,7 @@ def _strategist(
             settings.planner, kind=strategy.planner, cache_dir=settings.planner_cache_dir
         )
     return PlanningStrategist.for_dqn(
-        learner.dqn,
+        trainee.dqn,
         planner,  # the job's own when the kinds match: one LLM budget for the whole job
         every_n=strategy.every_n,
         mode=strategy.mode,
@@ -178,7 +178,7 @@ def _strategist(
 
 def _runner(
     spec: JobSpec,
-    learner: DQNLearner,
+    trainee: DQNTrainee,
     state: RunnerState,
     sink: StoreSink,
     planner: Planner,
@@ -189,13 +189,13 @@ def _runner(
         reviser = PlannerReviser(
             planner=planner,
             env_id=spec.env_id,
-            record=learner.record_episodes,
+            record=trainee.record_episodes,
             on_call=sink.planner_call,
             seed=spec.seed,
         )
     schedule = spec.schedule()
     return CurriculumRunner(
-        learner=learner,
+        trainee=trainee,
         state=state,
         sink=sink,
         total_steps=spec.total_steps,

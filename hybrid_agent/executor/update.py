@@ -85,7 +85,7 @@ def guide_margin_loss(q: torch.Tensor, guides: torch.Tensor, margin: float) -> t
     return ((q + margins).max(dim=1).values - q.gather(1, g).squeeze(1)).mean()
 
 
-class Learner:
+class DQNUpdate:
     """Double-DQN (by default) regression of `Q(s, a)` onto n-step targets from the replay."""
 
     def __init__(self, *, config: DQNConfig, online: nn.Module, target: nn.Module) -> None:
@@ -101,7 +101,7 @@ class Learner:
         self.mixed_precision = config.bf16 and config.network == "nature_cnn"
         self.n_updates = 0
 
-    def update(self, batch: ReplaySample) -> tuple[float, float, float]:
+    def step(self, batch: ReplaySample) -> tuple[float, float, float]:
         """One gradient step; returns (loss, mean Q of the taken actions, gradient norm)."""
         obs, next_obs = torch.from_numpy(batch.obs), torch.from_numpy(batch.next_obs)
         actions = torch.from_numpy(batch.actions).unsqueeze(1)

@@ -10,7 +10,7 @@ from torch import nn
 
 from hybrid_agent.executor import DQN, ReplaySample, TrainProgress, build_q_network, load_config
 from hybrid_agent.executor.exploration import Exploration, LinearSchedule
-from hybrid_agent.executor.learner import FusedRMSprop, Learner
+from hybrid_agent.executor.update import DQNUpdate, FusedRMSprop
 
 
 class LinearQ(nn.Module):
@@ -37,11 +37,11 @@ def batch(seed: int = 0, n: int = 16) -> ReplaySample:
     )
 
 
-def learner(**overrides: object) -> Learner:
+def make_update(**overrides: object) -> DQNUpdate:
     config = load_config({"preset": "cartpole", "max_grad_norm": None, **overrides})
     online, target = LinearQ(0), LinearQ(1)
-    result = Learner(config=config, online=online, target=target)
-    # Learner starts the target as a copy; give it different weights to tell them apart.
+    result = DQNUpdate(config=config, online=online, target=target)
+    # DQNUpdate starts the target as a copy; give it different weights to tell them apart.
     with torch.no_grad():
         for p in target.parameters():
             p.add_(0.5)
@@ -51,29 +51,29 @@ def learner(**overrides: object) -> Learner:
 @pytest.mark.parametrize("double", [True, False])
 @pytest.mark.parametrize("loss", ["huber", "mse"])
 def test_update_regresses_onto_the_n_step_target(double: bool, loss: str) -> None:
-    lrn = learner(double_dqn=double, loss=loss)
+    upd = make_update(double_dqn=double, loss=loss)
     b = batch()
     obs, next_obs = torch.from_numpy(b.obs), torch.from_numpy(b.next_obs)
     with torch.no_grad():
-        q_target_next = lrn.target(next_obs)
-        chooser = lrn.online(next_obs) if double else q_target_next
+        q_target_next = upd.target(next_obs)
+        chooser = upd.online(next_obs) if double else q_target_next
         best = chooser.argmax(1)
         y = (
             torch.from_numpy(b.returns)
             + torch.from_numpy(b.discounts) * q_target_next[torch.arange(16), best]
         )
-        q = lrn.online(obs)[torch.arange(16), torch.from_numpy(b.actions)]
+        q = upd.online(obs)[torch.arange(16), torch.from_numpy(b.actions)]
         expected = F.smooth_l1_loss(q, y) if loss == "huber" else F.mse_loss(q, y)
-    before = [p.detach().clone() for p in lrn.online.parameters()]
-    got_loss, q_mean, grad_norm = lrn.update(b)
+    before = [p.detach().clone() for p in upd.online.parameters()]
+    got_loss, q_mean, grad_norm = upd.step(b)
     assert got_loss == pytest.approx(float(expected), rel=1e-6)
     assert q_mean == pytest.approx(float(q.mean()), rel=1e-6)
-    assert grad_norm > 0 and lrn.n_updates == 1
-    assert any(not torch.equal(a, p) for a, p in zip(before, lrn.online.parameters(), strict=True))
+    assert grad_norm > 0 and upd.n_updates == 1
+    assert any(not torch.equal(a, p) for a, p in zip(before, upd.online.parameters(), strict=True))
 
 
 def test_terminated_windows_do_not_bootstrap() -> None:
-    lrn = learner()
+    upd = make_update()
     b = batch()
     zero = ReplaySample(
         obs=b.obs,
@@ -84,17 +84,17 @@ def test_terminated_windows_do_not_bootstrap() -> None:
         indices=b.indices,
     )
     with torch.no_grad():
-        q = lrn.online(torch.from_numpy(b.obs))[torch.arange(16), torch.from_numpy(b.actions)]
+        q = upd.online(torch.from_numpy(b.obs))[torch.arange(16), torch.from_numpy(b.actions)]
         expected = F.smooth_l1_loss(q, torch.from_numpy(b.returns))
-    assert lrn.update(zero)[0] == pytest.approx(float(expected), rel=1e-6)
+    assert upd.step(zero)[0] == pytest.approx(float(expected), rel=1e-6)
 
 
 def test_gradient_clipping_bounds_the_step() -> None:
-    lrn = learner(max_grad_norm=1e-3, loss="mse", optimizer="rmsprop")
+    upd = make_update(max_grad_norm=1e-3, loss="mse", optimizer="rmsprop")
     b = batch()
-    _, _, norm = lrn.update(b)
+    _, _, norm = upd.step(b)
     assert norm > 1e-3  # the raw norm is reported; the applied gradient was scaled to 1e-3
-    grads = [p.grad for p in lrn.params if p.grad is not None]
+    grads = [p.grad for p in upd.params if p.grad is not None]
     assert float(nn.utils.get_total_norm(grads)) == pytest.approx(1e-3, rel=1e-3)
 
 
@@ -115,11 +115,11 @@ def test_fused_rmsprop_is_torch_rmsprop() -> None:
 
 
 def test_target_update_hard_and_polyak() -> None:
-    lrn = learner()
-    lrn.update_target()
-    for t, o in zip(lrn.target.parameters(), lrn.online.parameters(), strict=True):
+    upd = make_update()
+    upd.update_target()
+    for t, o in zip(upd.target.parameters(), upd.online.parameters(), strict=True):
         assert torch.equal(t, o)
-    soft = learner(tau=0.25)
+    soft = make_update(tau=0.25)
     expected = [
         0.25 * o.detach() + 0.75 * t.detach()
         for t, o in zip(soft.target.parameters(), soft.online.parameters(), strict=True)
@@ -192,7 +192,7 @@ def test_learn_continues_counters_and_callbacks_can_stop() -> None:
     for x, y in zip(params(whole), params(split), strict=True):
         assert torch.equal(x, y)
     expected_updates = (400 - 64) // 8 * 2
-    assert whole.learner.n_updates == expected_updates
+    assert whole.update.n_updates == expected_updates
     seen: list[TrainProgress] = []
     stopper = tiny()
 
@@ -210,9 +210,9 @@ def test_target_follows_online_at_sync_points() -> None:
     synced.learn(200)
     lagging = tiny(target_update_interval=10_000)  # never within the run
     lagging.learn(200)
-    target, online = synced.learner.target.state_dict(), synced.q_net.state_dict()
+    target, online = synced.update.target.state_dict(), synced.q_net.state_dict()
     assert all(torch.equal(target[k], online[k]) for k in target)
-    target, online = lagging.learner.target.state_dict(), lagging.q_net.state_dict()
+    target, online = lagging.update.target.state_dict(), lagging.q_net.state_dict()
     assert not all(torch.equal(target[k], online[k]) for k in target)
 
 
@@ -237,7 +237,7 @@ def test_boltzmann_exploration_trains() -> None:
     dqn = tiny(exploration="boltzmann", boltzmann_initial_tau=5.0, boltzmann_final_tau=0.1)
     progress: list[TrainProgress] = []
     dqn.learn(200, callback=progress.append)
-    assert dqn.learner.n_updates > 0 and progress[-1].epsilon == 0.0
+    assert dqn.update.n_updates > 0 and progress[-1].epsilon == 0.0
     assert dqn.episodes > 0
 
 
@@ -258,14 +258,14 @@ def test_mixed_precision_update_agrees_with_float32() -> None:
     for bf16 in (False, True):
         torch.manual_seed(0)
         cfg = load_config(config, bf16=bf16, channels_last=bf16, max_grad_norm=None)
-        lrn = Learner(
+        upd = DQNUpdate(
             config=cfg,
             online=build_q_network(cfg, (4, 84, 84), 9),
             target=build_q_network(cfg, (4, 84, 84), 9),
         )
-        assert lrn.mixed_precision == bf16
-        losses.append(lrn.update(frames)[0])  # p.grad still holds this update's gradient
-        grads.append(torch.cat([p.grad.flatten() for p in lrn.params if p.grad is not None]))
+        assert upd.mixed_precision == bf16
+        losses.append(upd.step(frames)[0])  # p.grad still holds this update's gradient
+        grads.append(torch.cat([p.grad.flatten() for p in upd.params if p.grad is not None]))
     assert losses[1] == pytest.approx(losses[0], rel=1e-2)
     cosine = F.cosine_similarity(grads[0], grads[1], dim=0)
     assert float(cosine) > 0.99

@@ -8,15 +8,11 @@ from typing import Generic, Literal, Protocol, TypeVar, runtime_checkable
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from hybrid_agent.planner.schemas import (
-    Analysis,
-    Curriculum,
-    EpisodeDigest,
-    PlanningContext,
-    RewardSpec,
-    Strategy,
-    TaskInfo,
-)
+from hybrid_agent.contracts.analysis import Analysis
+from hybrid_agent.contracts.curriculum import Curriculum
+from hybrid_agent.contracts.inputs import EpisodeDigest, PlanningContext, TaskInfo
+from hybrid_agent.contracts.reward import RewardSpec
+from hybrid_agent.contracts.strategy import Strategy
 
 Capability = Literal["strategy", "reward_shaping", "curriculum", "analyze"]
 Outcome = Literal["ok", "repaired", "fallback"]

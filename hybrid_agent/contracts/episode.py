@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hybrid_agent.planner.protocol import PlannerCall
-from hybrid_agent.planner.schemas import Strategy
+from hybrid_agent.contracts.planner import PlannerCall
+from hybrid_agent.contracts.strategy import Strategy
 
 # Per-step arrays and their dtypes; every array has one entry per environment step.
 STEP_ARRAYS: dict[str, type[np.generic]] = {

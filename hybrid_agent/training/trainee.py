@@ -1,4 +1,4 @@
-"""The DQN behind the curriculum runner's :class:`~hybrid_agent.training.curriculum.Learner`.
+"""The DQN behind the curriculum runner's :class:`~hybrid_agent.training.curriculum.Trainee`.
 
 A thin adapter: the runner owns evaluation and checkpoint cadence (so they happen at the same
 global steps on every attempt), so the DQN's own periodic eval and checkpoints are switched off,
@@ -11,30 +11,29 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from hybrid_agent.episode import EpisodeRecord
+from hybrid_agent.contracts import CurriculumStage, EpisodeRecord, RewardSpec
 from hybrid_agent.executor.dqn import DQN, TrainProgress
 from hybrid_agent.executor.strategist import Strategist
-from hybrid_agent.planner.schemas import CurriculumStage, RewardSpec
 from hybrid_agent.training.curriculum import EvalResult, ProgressCallback
 from hybrid_agent.training.spec import JobSpec
 
 RECORD_EVERY_N = 1_000_000  # digest episodes ask the rules planner once, at episode start
 
 
-class DQNLearner:
+class DQNTrainee:
     def __init__(self, dqn: DQN) -> None:
         self.dqn = dqn
         self.strategist: Strategist | None = None  # acts in every chunk's training episodes
 
     @classmethod
-    def create(cls, spec: JobSpec, *, run_dir: Path) -> DQNLearner:
+    def create(cls, spec: JobSpec, *, run_dir: Path) -> DQNTrainee:
         config = spec.dqn_config().model_copy(update={"eval_every": 0, "checkpoint_every": 0})
         dqn = DQN(config=config, env_id=spec.env_id, seed=spec.seed, run_dir=run_dir)
         dqn.exploration_steps = config.exploration_horizon(spec.total_steps)
         return cls(dqn)
 
     @classmethod
-    def load(cls, checkpoint: Path, *, run_dir: Path) -> DQNLearner:
+    def load(cls, checkpoint: Path, *, run_dir: Path) -> DQNTrainee:
         return cls(DQN.load(checkpoint, resume=True, run_dir=run_dir))
 
     @property

@@ -1,0 +1,100 @@
+"""The contracts every layer shares: the floor of the package (docs/ARCHITECTURE.md §2, §5).
+
+Planner answers (:class:`Strategy`, :class:`RewardSpec`, :class:`Curriculum`,
+:class:`Analysis`) are bounded data, never code; planner inputs (:class:`PlanningContext`,
+:class:`TaskInfo`, :class:`EpisodeDigest`); the planner seam (:class:`Planner`,
+:class:`Planned`, :class:`PlannerCall`); what an episode leaves behind (:class:`EpisodeRecord`);
+a failure-analysis :class:`Report`. This package imports nothing else of the project, so any
+layer may import it without loading another (``tests/test_import_layers.py`` checks both).
+"""
+
+from hybrid_agent.contracts.analysis import (
+    Analysis,
+    Evidence,
+    Finding,
+    FindingKind,
+    Severity,
+    Suggestion,
+    SuggestionTarget,
+)
+from hybrid_agent.contracts.base import Name, ShortText, answer_schema, schema_hash
+from hybrid_agent.contracts.curriculum import (
+    AdvanceRule,
+    Curriculum,
+    CurriculumMetric,
+    CurriculumStage,
+    OverrideValue,
+)
+from hybrid_agent.contracts.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
+from hybrid_agent.contracts.inputs import (
+    DEFAULT_TOTAL_STEPS,
+    EnvFamily,
+    EpisodeDigest,
+    FeatureStats,
+    PlanningContext,
+    PlanningEvent,
+    TaskInfo,
+)
+from hybrid_agent.contracts.planner import (
+    Capability,
+    Outcome,
+    Planned,
+    Planner,
+    PlannerCall,
+    Stopwatch,
+)
+from hybrid_agent.contracts.report import Plot, Report
+from hybrid_agent.contracts.reward import MAX_REWARD_WEIGHT, RewardSignal, RewardSpec, RewardTerm
+from hybrid_agent.contracts.strategy import (
+    MAX_CONDITIONS,
+    MAX_RULES,
+    Condition,
+    Strategy,
+    StrategyRule,
+)
+
+__all__ = [
+    "DEFAULT_TOTAL_STEPS",
+    "MAX_CONDITIONS",
+    "MAX_REWARD_WEIGHT",
+    "MAX_RULES",
+    "STEP_ARRAYS",
+    "AdvanceRule",
+    "Analysis",
+    "Capability",
+    "Condition",
+    "Curriculum",
+    "CurriculumMetric",
+    "CurriculumStage",
+    "EnvFamily",
+    "EpisodeDigest",
+    "EpisodeRecord",
+    "Evidence",
+    "FeatureStats",
+    "Finding",
+    "FindingKind",
+    "Name",
+    "Outcome",
+    "OverrideValue",
+    "Planned",
+    "Planner",
+    "PlannerCall",
+    "PlanningContext",
+    "PlanningEvent",
+    "Plot",
+    "Report",
+    "RewardSignal",
+    "RewardSpec",
+    "RewardTerm",
+    "Severity",
+    "ShortText",
+    "Stopwatch",
+    "Strategy",
+    "StrategyChange",
+    "StrategyRule",
+    "Suggestion",
+    "SuggestionTarget",
+    "TaskInfo",
+    "answer_schema",
+    "schema_hash",
+]
