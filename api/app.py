@@ -21,17 +21,14 @@ import hybrid_agent
 from api import console
 from api.auth import APIKeyMiddleware, document_api_keys
 from api.errors import install_error_handlers
-from api.executors import ExecutorCache
 from api.metrics import Metrics
 from api.middleware import BodyLimitMiddleware, MetricsMiddleware
 from api.routers import LIFESPANS, ROUTERS, system
 from api.routers.sessions import ActFastPath
-from api.runner import EpisodeRunner
-from api.session_manager import SessionManager
 from hybrid_agent.config import Settings, get_settings
+from hybrid_agent.serving import EpisodeRunner, ExecutorCache, SessionManager, register_models
 from hybrid_agent.store import EpisodeRepository, ModelRegistry, open_store
 from hybrid_agent.store.episodes import new_owner
-from hybrid_agent.store.models_registry import SHIPPED_MODELS_DIR
 
 log = logging.getLogger(__name__)
 VIDEO_PINBALL = "ALE/VideoPinball-v5"
@@ -40,22 +37,6 @@ VIDEO_PINBALL = "ALE/VideoPinball-v5"
 def _operation_id(route: APIRoute) -> str:
     # Stable operation ids for generated clients: the route's name (unique per app).
     return route.name
-
-
-def register_models(registry: ModelRegistry, settings: Settings) -> tuple[list[str], list[str]]:
-    """Register the shipped executors and every checkpoint under ``settings.models_dir``.
-
-    Returns the names registered and the problems of the directories skipped.
-    """
-    names: list[str] = []
-    skipped: list[str] = []
-    for directory, source in ((SHIPPED_MODELS_DIR, "shipped"), (settings.models_dir, "models_dir")):
-        registered, problems = registry.sync_directory(directory, source=source)
-        names += registered
-        skipped += problems
-        for problem in problems:
-            log.warning("model not registered: %s", problem)
-    return names, skipped
 
 
 async def _expire_sessions(sessions: SessionManager, metrics: Metrics) -> None:
@@ -88,16 +69,18 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             VIDEO_PINBALL,
         )
     app.state.executors = executors = ExecutorCache(registry)
+    metrics: Metrics = app.state.metrics
     app.state.runner = runner = EpisodeRunner(
         store=store,
         settings=settings,
         executors=executors,
-        metrics=app.state.metrics,
         owner=owner,
         workers=app.state.episode_workers,
+        on_call=metrics.count_planner_call,
+        on_finished=metrics.count_episode,
     )
     app.state.sessions = sessions = SessionManager(
-        ttl_s=app.state.session_ttl_s, max_sessions=app.state.max_sessions
+        settings=settings, ttl_s=app.state.session_ttl_s, max_sessions=app.state.max_sessions
     )
     expiry = asyncio.create_task(_expire_sessions(sessions, app.state.metrics))
     try:

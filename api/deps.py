@@ -10,11 +10,9 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from api.executors import ExecutorCache
 from api.metrics import Metrics
-from api.runner import EpisodeRunner
-from api.session_manager import SessionManager
 from hybrid_agent.config import Settings
+from hybrid_agent.serving import EpisodeRunner, ExecutorCache, SessionManager
 from hybrid_agent.store import EpisodeRepository, ModelRegistry, Store
 
 

@@ -64,3 +64,6 @@ class Metrics:
 
     def count_planner_call(self, call: PlannerCall) -> None:
         self.planner_calls.labels(call.backend, call.capability, call.outcome).inc()
+
+    def count_episode(self, status: str) -> None:
+        self.episodes.labels(status).inc()

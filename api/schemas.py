@@ -10,15 +10,13 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-from hybrid_agent.config import PlannerKind
-from hybrid_agent.contracts import Name, PlannerCall, Strategy
+from hybrid_agent.contracts import Name, PlannerCall, PlannerOptions, Strategy
 from hybrid_agent.store.models import EpisodeRow, ModelRow
 from hybrid_agent.store.models_registry import MODEL_NAME
 
 MODEL_PATTERN = MODEL_NAME.pattern
 
 EpisodeStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-PlannerMode = Literal["async", "sync"]
 
 
 class _Request(BaseModel):
@@ -73,26 +71,6 @@ class ModelPublic(BaseModel):
 
 class ModelList(BaseModel):
     items: list[ModelPublic]
-
-
-# --------------------------------------------------------------------------- planner options
-
-
-class PlannerOptions(_Request):
-    """Which planner answers strategy requests, how often, and whether the loop waits."""
-
-    kind: PlannerKind = Field("rules", description="`rules` (offline) or `llm`.")
-    every_n: int | None = Field(
-        None, ge=1, le=1_000_000, description="Steps between requests; default from settings."
-    )
-    mode: PlannerMode = Field(
-        "async",
-        description="`async`: the executor never waits, an answer takes effect at the first "
-        "step after it arrives. `sync`: the loop waits (reproducible evaluation).",
-    )
-    deadline_s: float | None = Field(
-        None, gt=0, le=600, description="Async mode: after this, rules answer instead."
-    )
 
 
 # --------------------------------------------------------------------------- episodes

@@ -78,7 +78,8 @@ def _untrained_executor_dqn() -> Any:
 def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
     """Scores, lengths and wall time of one arm's games."""
     from hybrid_agent.agent import HybridAgent
-    from hybrid_agent.envs import describer_for, make_env
+    from hybrid_agent.contracts import Cadence
+    from hybrid_agent.envs import make_env
     from hybrid_agent.executor import DQN
     from hybrid_agent.planner import RulesPlanner
 
@@ -101,12 +102,9 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         env = make_env(ENV_ID, seed=SEED_BASE, **dqn.env_overrides)
         agent = HybridAgent(
             executor=dqn.executor,
-            planner=RulesPlanner() if arm in ("planner_only", "hierarchical") else None,
             env_id=ENV_ID,
-            action_names=dqn.action_names,
-            describer=describer_for(ENV_ID),
-            every_n=args.every_n,
-            mode="sync",
+            planner=RulesPlanner() if arm in ("planner_only", "hierarchical") else None,
+            cadence=Cadence(every_n=args.every_n, mode="sync"),
             explore=args.epsilon,
         )
         returns, lengths = [], []

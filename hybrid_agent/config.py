@@ -14,7 +14,8 @@ from urllib.parse import urlsplit
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-PlannerKind = Literal["rules", "llm"]
+from hybrid_agent.contracts.options import Cadence, PlannerKind, PlannerMode
+
 MIN_API_KEY_LENGTH = 16
 
 
@@ -57,6 +58,11 @@ class PlannerSettings(BaseModel):
     cache_dir: Path | None = Field(
         None, description="Reply cache directory; default `<data_dir>/planner_cache`."
     )
+
+    def cadence(self, *, mode: PlannerMode) -> Cadence:
+        """The defaults of a planning loop: these settings' ``every_n`` and ``deadline_s``,
+        with the caller's ``mode``."""
+        return Cadence(every_n=self.every_n, mode=mode, deadline_s=self.deadline_s)
 
     def secrets(self) -> list[str]:
         """The endpoint's key and any password in ``base_url`` (for :func:`redact`)."""

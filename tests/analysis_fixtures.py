@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 
 from hybrid_agent.agent import HybridAgent
-from hybrid_agent.contracts import EpisodeRecord
-from hybrid_agent.envs import action_names, describer_for, make_env
+from hybrid_agent.contracts import Cadence, EpisodeRecord
+from hybrid_agent.envs import action_names, make_env
 from hybrid_agent.executor import Executor, build_q_network, get_preset
 from hybrid_agent.planner.rules import RulesPlanner
 
@@ -23,11 +23,9 @@ def pinball_episode(seed: int, *, explore: float | None, max_steps: int = 1500) 
         network = build_q_network(get_preset("videopinball"), (4, 84, 84), len(names)).eval()
     agent = HybridAgent(
         executor=Executor(networks={"default": network}, action_names=names, seed=seed),
-        planner=RulesPlanner(),
         env_id=VP,
-        action_names=names,
-        describer=describer_for(VP),
-        mode="sync",
+        planner=RulesPlanner(),
+        cadence=Cadence(mode="sync"),
         explore=explore,
     )
     try:

@@ -15,15 +15,17 @@ import pytest
 import torch
 from openai_stub import OpenAIStub, chat_reply, openai_stub_fixture
 
-from hybrid_agent import agent as agent_module
+from hybrid_agent import planning as planning_module
 from hybrid_agent.agent import EpisodeCancelled, HybridAgent, _Frames
 from hybrid_agent.config import PlannerSettings
 from hybrid_agent.contracts import (
     Analysis,
+    Cadence,
     Curriculum,
     EpisodeDigest,
     Planned,
     PlannerCall,
+    PlannerMode,
     PlanningContext,
     RewardSpec,
     RewardTerm,
@@ -127,14 +129,19 @@ class LivesEnv(gym.Env[np.ndarray, int]):
         return np.array([np.sin(self.n), np.cos(self.n), 0.1 * self.n, 0.0], np.float32)
 
 
-def make_agent(planner: Any, **kwargs: Any) -> HybridAgent:
-    kwargs.setdefault("mode", "sync")
-    kwargs.setdefault("every_n", 10)
+def make_agent(
+    planner: Any,
+    *,
+    mode: PlannerMode = "sync",
+    every_n: int = 10,
+    deadline_s: float = 2.0,
+    **kwargs: Any,
+) -> HybridAgent:
     return HybridAgent(
         executor=cartpole_executor(),
         planner=planner,
         env_id="CartPole-v1",
-        action_names=ACTIONS,
+        cadence=Cadence(every_n=every_n, mode=mode, deadline_s=deadline_s),
         **kwargs,
     )
 
@@ -223,7 +230,7 @@ def test_async_planner_does_not_hold_up_steps() -> None:
 
 def test_async_deadline_lets_rules_answer(monkeypatch: pytest.MonkeyPatch) -> None:
     clock = [0.0]
-    monkeypatch.setattr(agent_module, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(planning_module, "monotonic", lambda: clock[0])
     gate = threading.Event()
     planner = ScriptedPlanner(lambda ctx: Strategy(allowed_actions=["LEFT"]), gate=gate)
 
@@ -323,12 +330,9 @@ def test_replay_with_the_reply_cache_gives_the_same_actions(
         planner = LLMPlanner(settings=stub_planner_settings, cache_dir=tmp_path / "cache")
         agent = HybridAgent(
             executor=cartpole_executor(seed=5),
-            planner=planner,
             env_id="CartPole-v1",
-            action_names=ACTIONS,
-            describer=describer_for("CartPole-v1"),
-            every_n=8,
-            mode="sync",
+            planner=planner,
+            cadence=Cadence(every_n=8, mode="sync"),
             explore=0.3,
         )
         try:

@@ -379,18 +379,3 @@ def test_a_waiting_llm_planner_does_not_block_the_event_loop(
                 release.set()
                 worker.join(120)
             assert result["r"].status_code == 200, result["r"].text
-
-
-def test_session_planning_history_stays_bounded(server: LiveServer) -> None:
-    from api.session_manager import MAX_HISTORY
-
-    c = server.client
-    s = open_session(
-        c, env_id="CartPole-v1", planner={"kind": "rules", "mode": "sync", "every_n": 1}
-    )
-    for _ in range(3 * MAX_HISTORY):
-        assert c.post(s["links"]["act"], json={"observation": [0, 0, 0, 0]}).status_code == 200
-    session = server.app.state.sessions.get(s["id"])
-    assert session.planning is not None
-    assert len(session.planning.calls) <= 2 * MAX_HISTORY
-    assert len(session.planning.strategies) <= 2 * MAX_HISTORY

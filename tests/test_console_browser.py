@@ -305,7 +305,8 @@ def test_pages_with_no_data_then_with_a_failed_episode_and_job(
     require_chromium()
     empty = tmp_path / "no-shipped-models"
     empty.mkdir()
-    monkeypatch.setattr("api.app.SHIPPED_MODELS_DIR", empty)  # a registry with no models at all
+    # a registry with no models at all
+    monkeypatch.setattr("hybrid_agent.serving.executors.SHIPPED_MODELS_DIR", empty)
     settings = server_settings_for(tmp_path)
     with run_server(settings, app_factory=fast_app) as live:
         assert live.client.get("/v1/models").json()["items"] == []

@@ -11,7 +11,14 @@ import pytest
 import torch
 from torch import nn
 
-from hybrid_agent.contracts import Condition, Planned, PlanningContext, Strategy, StrategyRule
+from hybrid_agent.contracts import (
+    Cadence,
+    Condition,
+    Planned,
+    PlanningContext,
+    Strategy,
+    StrategyRule,
+)
 from hybrid_agent.executor import DQN, DQNConfig, Executor, load_config
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.executor.replay import ReplayBuffer
@@ -165,7 +172,9 @@ def test_training_with_rules_stores_their_choice_for_the_states_they_held() -> N
         {"preset": "cartpole", "learning_starts": 50, "buffer_size": 1_000, "guide_margin": 0.8}
     )
     dqn = DQN(config=config, env_id="CartPole-v1", seed=0)
-    strategist = PlanningStrategist.for_dqn(dqn, PushRightWhenLeaning(), every_n=50)
+    strategist = PlanningStrategist.for_dqn(
+        dqn, PushRightWhenLeaning(), cadence=Cadence(every_n=50, mode="sync")
+    )
     try:
         dqn.learn(300, strategist=strategist)
     finally:

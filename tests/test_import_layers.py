@@ -32,6 +32,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "hybrid_agent.contracts.curriculum",
         "hybrid_agent.contracts.episode",
         "hybrid_agent.contracts.inputs",
+        "hybrid_agent.contracts.options",
         "hybrid_agent.contracts.planner",
         "hybrid_agent.contracts.report",
         "hybrid_agent.contracts.reward",
@@ -87,6 +88,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     ),
     "composition": (
         "hybrid_agent.agent",
+        "hybrid_agent.planning",
         "hybrid_agent.analysis",
         "hybrid_agent.analysis.detectors",
         "hybrid_agent.analysis.digest",
@@ -109,10 +111,11 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "hybrid_agent.training.supervisor",
         "hybrid_agent.training.trainee",
         "hybrid_agent.training.worker",
-        # Serving, though it still lives in api/ (docs/ARCHITECTURE.md D3).
-        "api.executors",
-        "api.runner",
-        "api.session_manager",
+        "hybrid_agent.serving",
+        "hybrid_agent.serving.agents",
+        "hybrid_agent.serving.episodes",
+        "hybrid_agent.serving.executors",
+        "hybrid_agent.serving.sessions",
     ),
     "entry": (
         "hybrid_agent.cli",
@@ -145,13 +148,7 @@ LAYER_OF = {module: i for i, modules in enumerate(LAYERS.values()) for module in
 
 # Upward imports that are known and scheduled to go; each must still occur (see
 # test_each_allowance_is_still_needed), so the entry goes when its import does.
-ALLOWED: dict[tuple[str, str], str] = {
-    # api/runner.py plays requested episodes (serving) but counts them in the HTTP app's
-    # Prometheus registry and answers with the HTTP status model; issue 10 item 3 moves the
-    # episode playing into the library's serving layer, which then imports neither.
-    ("api.runner", "api.metrics"): "issue 10 item 3 (serving layer)",
-    ("api.runner", "api.schemas"): "issue 10 item 3 (serving layer)",
-}
+ALLOWED: dict[tuple[str, str], str] = {}
 
 
 def module_name(path: Path) -> str:
@@ -314,6 +311,7 @@ BACKEND_MODULES = {"httpx", "pydantic_settings", "hybrid_agent.config", "hybrid_
         "import hybrid_agent.envs",
         "import hybrid_agent.contracts",
         "import hybrid_agent.agent",  # with the rules planner, which it falls back to
+        "import hybrid_agent.planning",
         "from hybrid_agent.planner import RulesPlanner",
     ],
 )

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from hybrid_agent.config import Settings
-from hybrid_agent.contracts import Planned, PlannerCall, PlanningContext, Strategy
+from hybrid_agent.config import PlannerSettings, Settings
+from hybrid_agent.contracts import Cadence, Planned, PlannerCall, PlanningContext, Strategy
 from hybrid_agent.executor import DQN, load_config
 from hybrid_agent.planner.rules import RulesPlanner
 from hybrid_agent.store import Store
 from hybrid_agent.store.jobs import JobRepository
 from hybrid_agent.training.spec import JobSpec
-from hybrid_agent.training.strategist import PlanningStrategist
+from hybrid_agent.training.strategist import TRAINING_CADENCE, PlanningStrategist
 from hybrid_agent.training.supervisor import JobSupervisor, SupervisorOptions
 
 CARTPOLE = {"preset": "cartpole", "learning_starts": 100, "buffer_size": 2_000}
@@ -65,7 +65,9 @@ def episode_lengths(arrays: dict[str, np.ndarray]) -> list[int]:
 def test_the_strategy_decides_every_training_action(tmp_path: Path) -> None:
     dqn = cartpole(seed=1)
     planner, calls = LeftOnly(), list[PlannerCall]()
-    strategist = PlanningStrategist.for_dqn(dqn, planner, every_n=4, on_call=calls.append)
+    strategist = PlanningStrategist.for_dqn(
+        dqn, planner, cadence=Cadence(every_n=4, mode="sync"), on_call=calls.append
+    )
     try:
         dqn.learn(150, strategist=strategist)
         dqn.learn(150, strategist=strategist)  # a job learns in chunks; episodes carry on
@@ -90,7 +92,7 @@ def test_the_strategy_decides_every_training_action(tmp_path: Path) -> None:
 def test_lost_lives_and_rewards_reach_the_planner() -> None:
     dqn = cartpole(seed=2)
     planner = LeftOnly()
-    strategist = PlanningStrategist.for_dqn(dqn, planner, every_n=100)
+    strategist = PlanningStrategist.for_dqn(dqn, planner)
     obs = dqn.env.reset(seed=0)[0]
     try:
         strategist.episode_start(dqn.env, obs, {"lives": 3})
@@ -123,7 +125,7 @@ def test_without_a_strategy_training_is_unchanged(tmp_path: Path, exploration: s
         strategist = None
         if how == "neutral":
             strategist = PlanningStrategist.for_dqn(
-                dqn, RulesPlanner(), every_n=50, on_call=calls.append
+                dqn, RulesPlanner(), cadence=Cadence(every_n=50, mode="sync"), on_call=calls.append
             )
             kwargs = {"strategist": strategist}
         dqn.learn(300, **kwargs)
@@ -148,9 +150,10 @@ def test_bad_strategy_specs_name_the_field() -> None:
     base = {"env_id": "CartPole-v1", "total_steps": 1_000}
     bad = [
         ({"every_n": 0}, ("strategy", "every_n")),
-        ({"every_n": 10**6}, ("strategy", "every_n")),
+        ({"every_n": 10**6 + 1}, ("strategy", "every_n")),
         ({"mode": "later"}, ("strategy", "mode")),
-        ({"planner": "oracle"}, ("strategy", "planner")),
+        ({"kind": "oracle"}, ("strategy", "kind")),
+        ({"planner": "oracle"}, ("strategy", "kind")),  # the name specs used before `kind`
         ({"deadline_s": 0}, ("strategy", "deadline_s")),
         ({"every": 10}, ("strategy", "every")),
     ]
@@ -159,13 +162,16 @@ def test_bad_strategy_specs_name_the_field() -> None:
             JobSpec.model_validate({**base, "strategy": strategy})
         assert [e["loc"] for e in info.value.errors()] == [loc], strategy
     spec = JobSpec.model_validate({**base, "strategy": {}})
-    assert spec.strategy is not None
-    assert (spec.strategy.planner, spec.strategy.every_n, spec.strategy.mode) == (
-        "rules",
-        100,
-        "sync",
-    )
+    assert spec.strategy is not None and spec.strategy.kind == "rules"
+    # a job waits for each answer unless its spec says otherwise; the numbers are the settings'
+    cadence = spec.strategy.cadence(PlannerSettings().cadence(mode=TRAINING_CADENCE.mode))
+    assert cadence == Cadence(every_n=100, mode="sync", deadline_s=2.0)
     assert JobSpec.model_validate(base).strategy is None
+    legacy = JobSpec.model_validate({**base, "strategy": {"planner": "llm", "every_n": 7}})
+    assert legacy.strategy is not None and (legacy.strategy.kind, legacy.strategy.every_n) == (
+        "llm",
+        7,
+    )
 
 
 def test_a_job_with_a_strategy_planner_records_its_strategy_calls(

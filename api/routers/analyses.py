@@ -28,8 +28,14 @@ from hybrid_agent.analysis.service import (
     planner_for,
     run_analysis,
 )
-from hybrid_agent.config import PlannerKind
-from hybrid_agent.contracts import EpisodeDigest, Finding, PlannerCall, Report, Suggestion
+from hybrid_agent.contracts import (
+    EpisodeDigest,
+    Finding,
+    PlannerCall,
+    PlannerKind,
+    Report,
+    Suggestion,
+)
 from hybrid_agent.store.analyses import AnalysisRepository
 
 router = APIRouter(prefix="/v1/analyses", tags=["analyses"])

@@ -11,8 +11,6 @@ from fastapi.responses import FileResponse
 
 from api.deps import EpisodesDep, ExecutorsDep, RunnerDep
 from api.errors import ProblemError, not_found, problem_responses, unprocessable
-from api.executors import ModelError
-from api.runner import NotRunHereError
 from api.schemas import (
     EpisodeCreate,
     EpisodeList,
@@ -24,8 +22,8 @@ from api.schemas import (
     StrategyTimeline,
 )
 from api.validation import MAX_INDEX, check_env_id, check_video_support
-from hybrid_agent.agent import NO_PLANNER
-from hybrid_agent.config import PlannerKind
+from hybrid_agent.contracts import PlannerKind
+from hybrid_agent.serving import ModelError, NotRunHereError
 from hybrid_agent.store import EpisodeRepository, EpisodeRow, is_id
 from hybrid_agent.video import MEDIA_TYPES
 
@@ -61,7 +59,6 @@ def _succeeded(episodes: EpisodeRepository, episode_id: str) -> EpisodeRow:
 def create_episode(
     body: EpisodeCreate,
     response: Response,
-    episodes: EpisodesDep,
     runner: RunnerDep,
     executors: ExecutorsDep,
 ) -> EpisodePublic:
@@ -74,7 +71,6 @@ def create_episode(
     except ModelError as e:
         raise unprocessable("body.model", str(e), "unknown_model") from None
     seed = body.seed if body.seed is not None else secrets.randbelow(2**31)
-    planner = body.planner
     if runner.full():
         raise ProblemError(
             429,
@@ -83,22 +79,7 @@ def create_episode(
             kind="too-many-episodes",
             headers={"Retry-After": RETRY_AFTER_S},
         )
-    row = episodes.create(
-        owner=runner.owner,
-        env_id=body.env_id,
-        model=resolved.name,
-        planner=planner.kind if planner is not None else NO_PLANNER,
-        planner_mode=planner.mode if planner is not None else NO_PLANNER,
-        every_n=(planner.every_n if planner is not None else None)
-        or runner.settings.planner.every_n,
-        seed=seed,
-        max_steps=body.max_steps,
-        record_video=body.record_video,
-        spec=body.model_dump(mode="json"),
-        untrained=resolved.untrained,
-        action_names=resolved.action_names,
-    )
-    runner.submit(row.id, body, seed)
+    row = runner.accept(body, model=resolved, seed=seed, spec=body.model_dump(mode="json"))
     response.headers["Location"] = f"/v1/episodes/{row.id}"
     return EpisodePublic.from_row(row)
 

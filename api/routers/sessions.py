@@ -19,7 +19,7 @@ from pydantic import ValidationError
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from api.auth import route_path
-from api.deps import ExecutorsDep, MetricsDep, SessionsDep, SettingsDep
+from api.deps import ExecutorsDep, MetricsDep, SessionsDep
 from api.errors import (
     ProblemError,
     body_validation_problem,
@@ -27,7 +27,6 @@ from api.errors import (
     problem_responses,
     unprocessable,
 )
-from api.executors import ModelError
 from api.metrics import Metrics
 from api.schemas import (
     ActRequest,
@@ -40,16 +39,16 @@ from api.schemas import (
     StepRequest,
     StepResponse,
 )
-from api.session_manager import (
+from api.validation import check_env_id, parse_observation
+from hybrid_agent.serving import (
     ActOutcome,
     EpisodeOverError,
+    ModelError,
     Session,
     SessionLimitError,
     SessionManager,
     StepOutcome,
 )
-from api.validation import check_env_id, parse_observation
-from hybrid_agent.planner import make_planner
 from hybrid_agent.store import is_id
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
@@ -80,7 +79,11 @@ def _public(session: Session, sessions: SessionManager) -> SessionPublic:
         observation_shape=list(model.obs_shape),
         observation_dtype=str(model.obs_dtype),
         planner=(
-            PlannerPublic(kind=session.planner_kind, mode=agent.mode, every_n=agent.every_n)
+            PlannerPublic(
+                kind=session.planner_kind,
+                mode=agent.cadence.mode,
+                every_n=agent.cadence.every_n,
+            )
             if session.planner_kind is not None
             else None
         ),
@@ -125,7 +128,6 @@ def create_session(
     response: Response,
     sessions: SessionsDep,
     executors: ExecutorsDep,
-    settings: SettingsDep,
     metrics: MetricsDep,
 ) -> SessionPublic:
     """Open a session for the caller's env (``client_env``) or for an env the service runs."""
@@ -134,21 +136,12 @@ def create_session(
         resolved = executors.resolve(body.env_id, body.model)
     except ModelError as e:
         raise unprocessable("body.model", str(e), "unknown_model") from None
-    options = body.planner
-    planner = (
-        make_planner(settings.planner, kind=options.kind, cache_dir=settings.planner_cache_dir)
-        if options is not None
-        else None
-    )
     try:
         session = sessions.open(
             model=resolved,
-            planner=planner,
+            options=body.planner,
             client_env=body.client_env,
             seed=body.seed if body.seed is not None else secrets.randbelow(2**31),
-            every_n=(options.every_n if options else None) or settings.planner.every_n,
-            mode=options.mode if options else "async",
-            deadline_s=(options.deadline_s if options else None) or settings.planner.deadline_s,
             explore=body.epsilon,
             on_call=metrics.count_planner_call,
         )
@@ -227,9 +220,9 @@ async def act_session(session_id: SessionId, request: Request) -> Response:
 
 
 def _blocks(state: Any, session_id: str) -> bool:
-    """Whether this session's decisions may wait on I/O: its planner is the LLM's."""
+    """Whether this session's decisions may wait on I/O (``Session.waits_on_io``)."""
     try:
-        return bool(state.sessions.get(session_id).planner_kind == "llm")
+        return bool(state.sessions.get(session_id).waits_on_io)
     except KeyError:
         return False
 
@@ -305,7 +298,7 @@ async def step_session(
         raise unprocessable("body.action", f"must be < {n_actions} (the env's actions)")
     start = time.perf_counter()
     try:
-        if session.planner_kind == "llm":  # may wait on HTTP: not on the event loop
+        if session.waits_on_io:  # may wait on HTTP: not on the event loop
             outcome = await run_in_threadpool(_locked_step, session, body.action)
         else:
             outcome = _locked_step(session, body.action)

@@ -3,7 +3,8 @@
 Planner answers (:class:`Strategy`, :class:`RewardSpec`, :class:`Curriculum`,
 :class:`Analysis`) are bounded data, never code; planner inputs (:class:`PlanningContext`,
 :class:`TaskInfo`, :class:`EpisodeDigest`); the planner seam (:class:`Planner`,
-:class:`Planned`, :class:`PlannerCall`); what an episode leaves behind (:class:`EpisodeRecord`);
+:class:`Planned`, :class:`PlannerCall`); how a planner is asked to direct an executor
+(:class:`PlannerOptions`, :class:`Cadence`); what an episode leaves behind (:class:`EpisodeRecord`);
 a failure-analysis :class:`Report`. This package imports nothing else of the project, so any
 layer may import it without loading another (``tests/test_import_layers.py`` checks both).
 """
@@ -35,6 +36,7 @@ from hybrid_agent.contracts.inputs import (
     PlanningEvent,
     TaskInfo,
 )
+from hybrid_agent.contracts.options import Cadence, PlannerKind, PlannerMode, PlannerOptions
 from hybrid_agent.contracts.planner import (
     Capability,
     Outcome,
@@ -61,6 +63,7 @@ __all__ = [
     "STEP_ARRAYS",
     "AdvanceRule",
     "Analysis",
+    "Cadence",
     "Capability",
     "Condition",
     "Curriculum",
@@ -79,6 +82,9 @@ __all__ = [
     "Planned",
     "Planner",
     "PlannerCall",
+    "PlannerKind",
+    "PlannerMode",
+    "PlannerOptions",
     "PlanningContext",
     "PlanningEvent",
     "Plot",

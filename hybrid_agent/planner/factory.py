@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import get_args
 
-from hybrid_agent.config import PlannerKind, PlannerSettings
-from hybrid_agent.contracts import Planner
+from hybrid_agent.config import PlannerSettings
+from hybrid_agent.contracts import Planner, PlannerKind
 from hybrid_agent.planner.llm import LLMPlanner
 from hybrid_agent.planner.rules import RulesPlanner
 

@@ -15,8 +15,14 @@ from typing import TYPE_CHECKING, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from hybrid_agent.config import PlannerKind
-from hybrid_agent.contracts import Curriculum, Name, RewardSpec, TaskInfo
+from hybrid_agent.contracts import (
+    Curriculum,
+    Name,
+    PlannerKind,
+    PlannerOptions,
+    RewardSpec,
+    TaskInfo,
+)
 
 if TYPE_CHECKING:
     from hybrid_agent.executor.config import DQNConfig
@@ -27,7 +33,6 @@ Problem = tuple[tuple[str | int, ...], str]  # (loc, message)
 # What the curriculum runner measures (the DQN's evaluation reports returns, not lengths).
 MEASURED_METRICS = ("eval_mean_return", "train_mean_return")
 PresetName = Literal["cartpole", "videopinball"]
-StrategyMode = Literal["sync", "async"]  # hybrid_agent.agent.PlannerMode (spec stays torch-free)
 
 
 class EvalSchedule(BaseModel):
@@ -42,27 +47,6 @@ class EvalSchedule(BaseModel):
     episodes: int | None = Field(None, ge=1, le=100, description="Episodes per evaluation.")
     epsilon: float | None = Field(
         None, ge=0.0, le=1.0, description="Exploration while evaluating; null = the config's."
-    )
-
-
-class StrategyPlanning(BaseModel):
-    """A planner directs the executor during training episodes (its ``Strategy`` capability).
-
-    Asked at each training episode's start, on each lost life and every ``every_n`` steps, as
-    in a played episode. ``sync`` (the default) waits for each answer, so a job is a function
-    of its spec (with the LLM reply cache); ``async`` never waits and falls back to the rules
-    planner after ``deadline_s`` of wall-clock time (an evaluation between chunks counts).
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    planner: PlannerKind = Field("rules", description="Who answers strategy requests.")
-    every_n: int = Field(
-        100, ge=1, le=100_000, description="Steps between periodic requests within an episode."
-    )
-    mode: StrategyMode = Field("sync", description="`sync` (reproducible) or `async`.")
-    deadline_s: float = Field(
-        2.0, gt=0.0, le=60.0, description="Async only: seconds before the rules planner answers."
     )
 
 
@@ -97,8 +81,13 @@ class JobSpec(BaseModel):
     planner: PlannerKind = Field(
         "rules", description="Who answers `planner` requests and revises stages."
     )
-    strategy: StrategyPlanning | None = Field(
-        None, description="A planner's strategies during training episodes; null = none."
+    strategy: PlannerOptions | None = Field(
+        None,
+        description="A planner directs the executor during training episodes, asked at each "
+        "episode's start, on each lost life and every `every_n` steps, as in a played episode; "
+        "`mode` defaults to `sync` here (with the LLM reply cache a job is then a function of "
+        "its spec; `async` falls back to rules after `deadline_s` of wall-clock time, an "
+        "evaluation between chunks included). null = none.",
     )
     revise: bool = Field(
         True,
@@ -116,6 +105,14 @@ class JobSpec(BaseModel):
     max_attempts: int = Field(
         3, ge=1, le=10, description="Attempts (first run + resumes) before the job fails."
     )
+
+    @field_validator("strategy", mode="before")
+    @classmethod
+    def _legacy_strategy_planner(cls, value: Any) -> Any:
+        # Specs stored before the planner options were shared name the kind `planner`.
+        if isinstance(value, dict) and "planner" in value and "kind" not in value:
+            value = {("kind" if k == "planner" else k): v for k, v in value.items()}
+        return value
 
     @field_validator("env_id")
     @classmethod

@@ -70,7 +70,8 @@ class DQNTrainee:
         is not perturbed.
         """
         from hybrid_agent.agent import HybridAgent
-        from hybrid_agent.envs import describer_for, make_env
+        from hybrid_agent.contracts import Cadence
+        from hybrid_agent.envs import make_env
         from hybrid_agent.executor.executor import Executor
         from hybrid_agent.planner.rules import RulesPlanner
 
@@ -80,12 +81,9 @@ class DQNTrainee:
         )
         agent = HybridAgent(
             executor=executor,
-            planner=RulesPlanner(),
             env_id=dqn.env_id,
-            action_names=dqn.action_names,
-            describer=describer_for(dqn.env_id),
-            every_n=RECORD_EVERY_N,
-            mode="sync",
+            planner=RulesPlanner(),
+            cadence=Cadence(every_n=RECORD_EVERY_N, mode="sync"),
             explore=0.0,
         )
         overrides: dict[str, Any] = dict(stage.env_overrides)

@@ -30,7 +30,7 @@ from hybrid_agent.training.curriculum import CurriculumRunner, Outcome, RunnerSt
 from hybrid_agent.training.progress import StoreSink
 from hybrid_agent.training.revise import PlannerReviser
 from hybrid_agent.training.spec import JobSpec, curriculum_problems, describe, task_for
-from hybrid_agent.training.strategist import PlanningStrategist
+from hybrid_agent.training.strategist import TRAINING_CADENCE, PlanningStrategist
 from hybrid_agent.training.trainee import DQNTrainee
 
 log = logging.getLogger(__name__)
@@ -162,16 +162,14 @@ def _strategist(
     if spec.strategy is None:
         return None
     strategy = spec.strategy
-    if strategy.planner != spec.planner:
+    if strategy.kind != spec.planner:
         planner = make_planner(
-            settings.planner, kind=strategy.planner, cache_dir=settings.planner_cache_dir
+            settings.planner, kind=strategy.kind, cache_dir=settings.planner_cache_dir
         )
     return PlanningStrategist.for_dqn(
         trainee.dqn,
         planner,  # the job's own when the kinds match: one LLM budget for the whole job
-        every_n=strategy.every_n,
-        mode=strategy.mode,
-        deadline_s=strategy.deadline_s,
+        cadence=strategy.cadence(settings.planner.cadence(mode=TRAINING_CADENCE.mode)),
         on_call=sink.planner_call,
     )
 

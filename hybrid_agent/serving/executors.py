@@ -1,4 +1,5 @@
-"""Which executor acts for a request: a registered model, or an untrained one, with its skills.
+"""The models a service serves (:func:`register_models`) and which executor acts for a request:
+a registered model, or an untrained one, with its skills (:class:`ExecutorCache`).
 
 Networks are loaded once per registered model and shared (inference only); each episode or
 session gets its own :class:`~hybrid_agent.executor.Executor` around them (its own RNG, its
@@ -17,15 +18,33 @@ import numpy as np
 import torch
 from torch import nn
 
+from hybrid_agent.config import Settings
 from hybrid_agent.envs import SPACE_OVERRIDES, action_names, env_family, make_env
 from hybrid_agent.executor.checkpoint import load_network, read_meta
 from hybrid_agent.executor.config import get_preset, preset_for
 from hybrid_agent.executor.executor import Executor
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.store import ModelRegistry, ModelRow
+from hybrid_agent.store.models_registry import SHIPPED_MODELS_DIR
 
 log = logging.getLogger(__name__)
 UNTRAINED_SEED = 0  # untrained weights are the same on every start: episodes stay comparable
+
+
+def register_models(registry: ModelRegistry, settings: Settings) -> tuple[list[str], list[str]]:
+    """Register the shipped executors and every checkpoint under ``settings.models_dir``.
+
+    Returns the names registered and the problems of the directories skipped.
+    """
+    names: list[str] = []
+    skipped: list[str] = []
+    for directory, source in ((SHIPPED_MODELS_DIR, "shipped"), (settings.models_dir, "models_dir")):
+        registered, problems = registry.sync_directory(directory, source=source)
+        names += registered
+        skipped += problems
+        for problem in problems:
+            log.warning("model not registered: %s", problem)
+    return names, skipped
 
 
 class ModelError(ValueError):

@@ -1,4 +1,5 @@
-"""Runs accepted episodes on a small thread pool, never on the event loop.
+"""Plays requested episodes (agent + env + video) on a small thread pool, never on the event
+loop: :class:`EpisodeRunner`.
 
 At most ``settings.max_queued_episodes`` episodes are unfinished (queued or running) at once:
 once :meth:`EpisodeRunner.full`, the API answers 429. :meth:`EpisodeRunner.cancel`
@@ -14,20 +15,38 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Protocol
 
-from api.executors import ExecutorCache
-from api.metrics import Metrics
-from api.schemas import EpisodeCreate
-from hybrid_agent.agent import HybridAgent
+from hybrid_agent.agent import NO_PLANNER
 from hybrid_agent.config import Settings
-from hybrid_agent.envs import describer_for, make_env
-from hybrid_agent.planner import make_planner
-from hybrid_agent.store import EpisodeRepository, Store, VideoFile
+from hybrid_agent.contracts import PlannerCall, PlannerOptions
+from hybrid_agent.envs import make_env
+from hybrid_agent.serving.agents import close_agent, served_agent, served_cadence
+from hybrid_agent.serving.executors import ExecutorCache, ResolvedModel
+from hybrid_agent.store import EpisodeRepository, EpisodeRow, Store, VideoFile
 from hybrid_agent.video import encode_gif, frame_ms
 
 log = logging.getLogger(__name__)
 VIDEO_NAME = "video.gif"
+
+
+class EpisodeRequest(Protocol):
+    """What an episode request says (the HTTP API's ``EpisodeCreate`` is one)."""
+
+    @property
+    def env_id(self) -> str: ...
+    @property
+    def model(self) -> str | None: ...
+    @property
+    def planner(self) -> PlannerOptions | None: ...
+    @property
+    def max_steps(self) -> int | None: ...
+    @property
+    def record_video(self) -> bool: ...
+    @property
+    def epsilon(self) -> float | None: ...
 
 
 class NotRunHereError(RuntimeError):
@@ -35,21 +54,29 @@ class NotRunHereError(RuntimeError):
 
 
 class EpisodeRunner:
+    """Accepts episodes (a ``queued`` row each) and plays them on ``workers`` threads.
+
+    ``on_call`` hears every planner call; ``on_finished`` every episode's final status
+    (``succeeded``, ``failed`` or ``cancelled``).
+    """
+
     def __init__(
         self,
         *,
         store: Store,
         settings: Settings,
         executors: ExecutorCache,
-        metrics: Metrics,
         owner: str,
         workers: int = 2,
+        on_call: Callable[[PlannerCall], None] | None = None,
+        on_finished: Callable[[str], None] | None = None,
     ) -> None:
         self.repo = EpisodeRepository(store)
         self.settings = settings
         self.executors = executors
-        self.metrics = metrics
         self.owner = owner
+        self.on_call = on_call
+        self.on_finished = on_finished
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="episode")
         self._stopping = threading.Event()
         self._lock = threading.Lock()
@@ -67,10 +94,36 @@ class EpisodeRunner:
         with self._lock:
             return len(self._unfinished) >= self.max_unfinished
 
-    def submit(self, episode_id: str, spec: EpisodeCreate, seed: int) -> None:
+    def accept(
+        self,
+        request: EpisodeRequest,
+        *,
+        model: ResolvedModel,
+        seed: int,
+        spec: dict[str, Any],
+    ) -> EpisodeRow:
+        """Store ``request`` as a ``queued`` episode (``spec``: the request as JSON, kept
+        with it) for ``model`` and queue it; return its row."""
+        options = request.planner
+        cadence = served_cadence(options, self.settings.planner)
+        row = self.repo.create(
+            owner=self.owner,
+            env_id=request.env_id,
+            model=model.name,
+            planner=options.kind if options is not None else NO_PLANNER,
+            planner_mode=cadence.mode if options is not None else NO_PLANNER,
+            every_n=cadence.every_n,
+            seed=seed,
+            max_steps=request.max_steps,
+            record_video=request.record_video,
+            spec=spec,
+            untrained=model.untrained,
+            action_names=model.action_names,
+        )
         with self._lock:
-            self._unfinished.add(episode_id)
-        self._pool.submit(self._run, episode_id, spec, seed)
+            self._unfinished.add(row.id)
+        self._pool.submit(self._run, row.id, request, seed)
+        return row
 
     def cancel(self, episode_id: str) -> None:
         """A queued episode is cancelled now; a running one stops at its next step."""
@@ -91,7 +144,7 @@ class EpisodeRunner:
         for episode_id in left:
             self.repo.fail(episode_id, "service stopped before the episode ran")
 
-    def _run(self, episode_id: str, spec: EpisodeCreate, seed: int) -> None:
+    def _run(self, episode_id: str, request: EpisodeRequest, seed: int) -> None:
         status = "failed"
         with self._lock:
             skip = episode_id in self._cancelled  # cancelled while queued: already stored
@@ -101,11 +154,11 @@ class EpisodeRunner:
             else:
                 self._started.add(episode_id)
         if skip:
-            self.metrics.episodes.labels("cancelled").inc()
+            self._finished("cancelled")
             return
         try:
             self.repo.mark_running(episode_id)
-            self._play(episode_id, spec, seed)
+            self._play(episode_id, request, seed)
             status = "succeeded"
         except Exception as e:
             if episode_id in self._cancelled and not self._stopping.is_set():
@@ -120,57 +173,49 @@ class EpisodeRunner:
                 self._unfinished.discard(episode_id)
                 self._started.discard(episode_id)
                 self._cancelled.discard(episode_id)
-            self.metrics.episodes.labels(status).inc()
+            self._finished(status)
+
+    def _finished(self, status: str) -> None:
+        if self.on_finished is not None:
+            self.on_finished(status)
 
     def _should_stop(self, episode_id: str) -> bool:
         return self._stopping.is_set() or episode_id in self._cancelled
 
-    def _play(self, episode_id: str, spec: EpisodeCreate, seed: int) -> None:
-        resolved = self.executors.resolve(spec.env_id, spec.model)
-        planner_settings = self.settings.planner
-        options = spec.planner
-        planner = (
-            make_planner(
-                planner_settings, kind=options.kind, cache_dir=self.settings.planner_cache_dir
-            )
-            if options is not None
-            else None
-        )
-        env = make_env(
-            spec.env_id,
+    def _play(self, episode_id: str, request: EpisodeRequest, seed: int) -> None:
+        resolved = self.executors.resolve(request.env_id, request.model)
+        agent = served_agent(
+            resolved,
+            request.planner,
+            self.settings,
             seed=seed,
-            render_mode="rgb_array" if spec.record_video else None,
-            **resolved.env_overrides,
+            explore=request.epsilon,
+            on_call=self.on_call,
         )
+        env = None
         try:
-            agent = HybridAgent(
-                executor=resolved.executor(seed=seed),
-                planner=planner,
-                env_id=spec.env_id,
-                action_names=resolved.action_names,
-                describer=describer_for(spec.env_id),
-                every_n=(options.every_n if options else None) or planner_settings.every_n,
-                mode=options.mode if options else "async",
-                deadline_s=(options.deadline_s if options else None) or planner_settings.deadline_s,
-                explore=spec.epsilon,
-                on_call=self.metrics.count_planner_call,
+            # The model's space overrides (e.g. no nudge actions) shape the env it plays.
+            env = make_env(
+                request.env_id,
+                seed=seed,
+                render_mode="rgb_array" if request.record_video else None,
+                **resolved.env_overrides,
             )
             record = agent.run_episode(
                 env,
                 seed=seed,
-                max_steps=spec.max_steps,
-                record_frames=spec.record_video,
+                max_steps=request.max_steps,
+                record_frames=request.record_video,
                 model=resolved.name,
                 untrained=resolved.untrained,
                 should_stop=lambda: self._should_stop(episode_id),
             )
         finally:
-            env.close()
-            close = getattr(planner, "close", None)
-            if close is not None:
-                close()
+            if env is not None:
+                env.close()
+            close_agent(agent)
         video = None
         if record.frames:
-            delay = frame_ms(spec.env_id, record.length, len(record.frames))
+            delay = frame_ms(request.env_id, record.length, len(record.frames))
             video = VideoFile(VIDEO_NAME, encode_gif(record.frames, delay_ms=delay))
         self.repo.complete(episode_id, record, video=video)

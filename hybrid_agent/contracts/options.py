@@ -1,0 +1,66 @@
+"""How a planner directs an executor: :class:`PlannerOptions` (asked for) and :class:`Cadence`
+(resolved). One model for every caller: an episode's and a session's ``planner``, a training
+job's ``strategy``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+PlannerKind = Literal["rules", "llm"]
+# async: the executor never waits for an answer; sync: the loop waits (reproducible replays).
+PlannerMode = Literal["async", "sync"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Cadence:
+    """When a planning loop asks and how it waits: every ``every_n`` steps (and on events),
+    ``mode`` async or sync, and in async mode ``deadline_s`` before the fallback answers."""
+
+    every_n: int = 100
+    mode: PlannerMode = "async"
+    deadline_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("async", "sync"):
+            raise ValueError(f"mode must be 'async' or 'sync', not {self.mode!r}")
+        if self.every_n < 1:
+            raise ValueError(f"every_n must be >= 1, not {self.every_n}")
+        if not self.deadline_s > 0:
+            raise ValueError(f"deadline_s must be > 0, not {self.deadline_s}")
+
+
+class PlannerOptions(BaseModel):
+    """Which planner directs an executor, how often, and whether the loop waits for it.
+
+    Null fields take the defaults (:meth:`cadence`): ``every_n`` and ``deadline_s`` from the
+    settings (``HYBRID_AGENT_PLANNER__EVERY_N``, ``__DEADLINE_S``), ``mode`` from the caller.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: PlannerKind = Field("rules", description="`rules` (offline) or `llm`.")
+    every_n: int | None = Field(
+        None, ge=1, le=1_000_000, description="Steps between requests; default from settings."
+    )
+    mode: PlannerMode | None = Field(
+        None,
+        description="`async`: the executor never waits, an answer takes effect at the first "
+        "step after it arrives. `sync`: the loop waits (reproducible evaluation). Default: "
+        "`async` for episodes and sessions, `sync` for training jobs (a job is then a "
+        "function of its spec).",
+    )
+    deadline_s: float | None = Field(
+        None, gt=0, le=600, description="Async mode: after this, rules answer instead."
+    )
+
+    def cadence(self, defaults: Cadence) -> Cadence:
+        """These options with the gaps filled from ``defaults`` (the settings' numbers and the
+        caller's mode)."""
+        return Cadence(
+            every_n=self.every_n or defaults.every_n,
+            mode=self.mode or defaults.mode,
+            deadline_s=self.deadline_s or defaults.deadline_s,
+        )

@@ -1,0 +1,53 @@
+"""The agent a served episode or session plays with: a resolved model, the request's planner
+options and the service's settings, put together in one place."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from hybrid_agent.agent import HybridAgent
+from hybrid_agent.config import PlannerSettings, Settings
+from hybrid_agent.contracts import Cadence, PlannerCall, PlannerMode, PlannerOptions
+from hybrid_agent.planner.factory import make_planner
+from hybrid_agent.serving.executors import ResolvedModel
+
+SERVING_MODE: PlannerMode = "async"  # by default a served executor never waits for its planner
+
+
+def served_cadence(options: PlannerOptions | None, defaults: PlannerSettings) -> Cadence:
+    """When a served agent asks its planner (``options`` None: no planner; the numbers
+    recorded are the settings' defaults)."""
+    return (options or PlannerOptions()).cadence(defaults.cadence(mode=SERVING_MODE))
+
+
+def served_agent(
+    model: ResolvedModel,
+    options: PlannerOptions | None,
+    settings: Settings,
+    *,
+    seed: int,
+    explore: float | None,
+    on_call: Callable[[PlannerCall], None] | None = None,
+) -> HybridAgent:
+    """``model``'s executor (its own RNG, seeded ``seed``) under the planner ``options`` ask for
+    (None: the executor acts alone). Release it with :func:`close_agent`."""
+    planner = (
+        make_planner(settings.planner, kind=options.kind, cache_dir=settings.planner_cache_dir)
+        if options is not None
+        else None
+    )
+    return HybridAgent(
+        executor=model.executor(seed=seed),
+        env_id=model.env_id,
+        planner=planner,
+        cadence=served_cadence(options, settings.planner),
+        explore=explore,
+        on_call=on_call,
+    )
+
+
+def close_agent(agent: HybridAgent) -> None:
+    """Release what the agent's planner holds (the LLM planner's HTTP client)."""
+    close = getattr(agent.planner, "close", None)
+    if close is not None:
+        close()
