@@ -50,7 +50,7 @@ def free_port() -> int:
 
 def start_server(data_dir: Path, port: int) -> subprocess.Popen[bytes]:
     env = {**os.environ, "HYBRID_AGENT_TORCH_THREADS": "1", "HYBRID_AGENT_DATA_DIR": str(data_dir)}
-    command = [sys.executable, "-m", "hybrid_agent.cli", "serve", "--port", str(port)]
+    command = [sys.executable, "-m", "api.cli", "serve", "--port", str(port)]
     proc = subprocess.Popen([*command, "--log-level", "warning"], cwd=REPO_ROOT, env=env)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:

@@ -1,9 +1,10 @@
-"""``hybrid-agent serve | train | play | analyze``.
+"""``hybrid-agent train | play | analyze`` (the console script, ``api.cli``, adds ``serve``).
 
 Each subcommand lives in its own module exposing ``HELP``, ``add_arguments(parser)`` and
 ``run(args) -> int``. Command modules import only argparse-level things at the top and do their
 heavy imports (torch, fastapi) inside ``run``, so ``--help`` is quick and a missing optional
-dependency only affects the command that needs it.
+dependency only affects the command that needs it. The library's commands are listed here; the
+web layer, which imports the library and never the other way round, adds its own.
 """
 
 from __future__ import annotations
@@ -11,20 +12,20 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 COMMANDS = {
-    "serve": "api.server",
     "train": "hybrid_agent.training.train_command",
     "play": "hybrid_agent.training.play_command",
     "analyze": "hybrid_agent.analysis.analyze_command",
 }
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hybrid-agent", description=__doc__.splitlines()[0])
+def _parser(commands: Mapping[str, str]) -> argparse.ArgumentParser:
+    names = "|".join(commands)
+    parser = argparse.ArgumentParser(prog="hybrid-agent", description=f"hybrid-agent {names}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, module_name in COMMANDS.items():
+    for name, module_name in commands.items():
         module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
@@ -32,8 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+def main(argv: Sequence[str] | None = None, *, commands: Mapping[str, str] = COMMANDS) -> int:
+    """Run one of ``commands`` (name -> module) as ``argv`` says."""
+    args = _parser(commands).parse_args(argv)
     return int(args._module.run(args))
 
 

@@ -9,7 +9,7 @@ from pydantic import ValidationError
 from server_fixture import LiveServer, live_server, run_server, server_settings_for, wait_episode
 
 from api.auth import check_bind
-from hybrid_agent.cli import main as cli_main
+from api.cli import main as cli_main
 from hybrid_agent.config import get_settings
 
 __all__ = ["live_server"]  # the fixture

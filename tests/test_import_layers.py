@@ -126,6 +126,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "api",
         "api.app",
         "api.auth",
+        "api.cli",
         "api.console",
         "api.deps",
         "api.errors",
