@@ -161,3 +161,18 @@ def test_exploration_horizon() -> None:
     assert get_preset("videopinball").exploration_horizon(1_000_000) == 100_000
     fractional = load_config({"exploration_steps": None, "exploration_fraction": 0.25})
     assert fractional.exploration_horizon(40_000) == 10_000
+
+
+def test_bf16_auto_follows_the_cpu_and_explicit_values_win(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    from hybrid_agent.executor.config import bf16_enabled
+
+    assert load_config({"preset": "videopinball"}).bf16 == "auto"
+    for native in (True, False):
+        monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda n=native: n)
+        assert bf16_enabled(load_config({"preset": "videopinball"})) is native
+        assert bf16_enabled(load_config({"preset": "videopinball"}, bf16=True)) is True
+        assert bf16_enabled(load_config({"preset": "videopinball"}, bf16=False)) is False
+    with pytest.raises(ConfigError, match="bf16"):
+        load_config({"preset": "videopinball"}, bf16="sometimes")

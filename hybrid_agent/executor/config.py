@@ -156,8 +156,11 @@ class DQNConfig(BaseModel):
     torch_threads: int | None = Field(
         None, ge=1, le=256, description="torch intra-op threads; null = leave torch's setting."
     )
-    bf16: bool = Field(
-        False, description="bfloat16 autocast for the convolutions (heads and loss stay fp32)."
+    bf16: bool | Literal["auto"] = Field(
+        False,
+        description="bfloat16 autocast for the convolutions (heads and loss stay fp32). "
+        '"auto": on when the CPU computes bfloat16 natively (AVX-512 BF16 or AMX); elsewhere '
+        "oneDNN emulates it, measured 6x slower per update on an AVX2-only CPU.",
     )
     channels_last: bool = Field(False, description="channels_last memory format for the CNN.")
 
@@ -237,7 +240,7 @@ _VIDEOPINBALL_SEED = DQNConfig(
     eval_epsilon=0.05,
     checkpoint_every=50_000,
     log_every=1000,
-    bf16=True,
+    bf16="auto",
     channels_last=True,
     reward_spec=RewardSpec(
         terms=[RewardTerm(signal="life_lost", weight=-100.0)],
@@ -375,3 +378,12 @@ def _readable(error: ValidationError) -> str:
             shown = "" if isinstance(given, dict) else f" (got {given!r})"
             lines.append(f"{field or 'config'}: {problem['msg']}{shown}")
     return "invalid DQN config: " + "; ".join(lines)
+
+
+def bf16_enabled(config: DQNConfig) -> bool:
+    """Whether `config.bf16` turns bfloat16 on here ("auto": when the CPU has native bf16)."""
+    if config.bf16 != "auto":
+        return bool(config.bf16)
+    import torch
+
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())

@@ -4,12 +4,13 @@ Observations go in as they come from the env: uint8 frames are scaled to [0, 1] 
 network (so the replay and the acting path never make float copies of frames), float vectors
 pass through.
 
-Precision with `bf16` (CNN only; the CPU has AMX): the convolutions always run under bfloat16
-autocast; the hidden fully connected layers follow the caller's autocast, which `DQNUpdate`
-turns on for its step (mixed-precision training) and acting leaves off (at batch 1, casting
-the 3136x512 weight would cost more than the bf16 matmul saves). The Q heads always run in
-float32, so Q-values and the loss keep float32 precision: Video Pinball's Q-values reach the
-thousands, where bfloat16's 8-bit mantissa would swamp the TD error.
+Precision with `bf16` (CNN only; worth it where the CPU computes bf16 natively, see
+`bf16_enabled`): the convolutions always run under bfloat16 autocast; the hidden fully connected
+layers follow the caller's autocast, which `DQNUpdate` turns on for its step (mixed-precision
+training) and acting leaves off (at batch 1, casting the 3136x512 weight would cost more than
+the bf16 matmul saves). The Q heads always run in float32, so Q-values and the loss keep float32
+precision: Video Pinball's Q-values reach the thousands, where bfloat16's 8-bit mantissa would
+swamp the TD error.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from hybrid_agent.executor.config import DQNConfig, NetworkKind
+from hybrid_agent.executor.config import DQNConfig, NetworkKind, bf16_enabled
 
 # Nature DQN (Mnih et al. 2015): 32x8x8/4, 64x4x4/2, 64x3x3/1.
 _NATURE_CONVS = ((32, 8, 4), (64, 4, 2), (64, 3, 1))
@@ -114,6 +115,6 @@ def build_q_network(
         kind=config.network,
         hidden_sizes=config.hidden_sizes,
         dueling=config.dueling,
-        bf16=speed and config.bf16,
+        bf16=speed and bf16_enabled(config),
         channels_last=speed and config.channels_last,
     )

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hybrid_agent.executor.config import DQNConfig
+from hybrid_agent.executor.config import DQNConfig, bf16_enabled
 from hybrid_agent.executor.replay import ReplaySample
 from hybrid_agent.executor.value_transform import h, h_inv
 
@@ -98,7 +98,7 @@ class DQNUpdate:
         self.optimizer = make_optimizer(config, self.params)
         self.loss_fn = F.smooth_l1_loss if config.loss == "huber" else F.mse_loss
         self.max_grad_norm = config.max_grad_norm or float("inf")
-        self.mixed_precision = config.bf16 and config.network == "nature_cnn"
+        self.mixed_precision = bf16_enabled(config) and config.network == "nature_cnn"
         self.n_updates = 0
 
     def step(self, batch: ReplaySample) -> tuple[float, float, float]:
