@@ -26,6 +26,7 @@ from api.middleware import BodyLimitMiddleware, MetricsMiddleware
 from api.routers import LIFESPANS, ROUTERS, system
 from api.routers.sessions import ActFastPath
 from hybrid_agent.config import Settings, get_settings
+from hybrid_agent.executor.batching import ActBatcher
 from hybrid_agent.serving import EpisodeRunner, ExecutorCache, SessionManager, register_models
 from hybrid_agent.store import EpisodeRepository, ModelRegistry, open_store
 from hybrid_agent.store.episodes import new_owner
@@ -82,6 +83,16 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.sessions = sessions = SessionManager(
         settings=settings, ttl_s=app.state.session_ttl_s, max_sessions=app.state.max_sessions
     )
+    app.state.act_batcher = batcher = (
+        ActBatcher(
+            max_batch=settings.act_batch_max,
+            window_s=settings.act_batch_window_ms / 1000.0,
+            max_queue=settings.act_batch_queue,
+            on_batch=lambda size, _seconds: metrics.act_batch_size.observe(size),
+        )
+        if settings.act_batch_max > 1
+        else None
+    )
     expiry = asyncio.create_task(_expire_sessions(sessions, app.state.metrics))
     try:
         async with AsyncExitStack() as hooks:
@@ -99,6 +110,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.ready = False
         expiry.cancel()
         sessions.close_all()
+        if batcher is not None:
+            await asyncio.to_thread(batcher.close)
         await asyncio.to_thread(runner.stop)
         store.close()
 

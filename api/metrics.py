@@ -44,6 +44,12 @@ class Metrics:
             buckets=LATENCY_BUCKETS,
             registry=self.registry,
         )
+        self.act_batch_size = Histogram(
+            "hybrid_agent_act_batch_size",
+            "Act requests answered by one forward of the act batcher.",
+            buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024),
+            registry=self.registry,
+        )
         self.planner_calls = Counter(
             "hybrid_agent_planner_calls_total",
             "Planner calls by backend, capability and outcome (ok, repaired, fallback).",

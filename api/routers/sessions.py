@@ -2,12 +2,16 @@
 
 The act path is the latency-critical one: it runs on the event loop (an MLP forward pass is
 tens of microseconds; a thread hop would cost more), writes nothing to the database, and
-answers with pre-serialised JSON. Sessions with the LLM planner are the exception: a planner
-call may wait on HTTP (``sync`` mode), so their act and step run in the thread pool.
+answers with pre-serialised JSON. Image-observation models (a CNN forward costs milliseconds)
+go through the app's act batcher instead: acts of different sessions of one model that arrive
+together share one forward, run on the batcher's thread. Sessions with the LLM planner are the
+exception to both: a planner call may wait on HTTP (``sync`` mode), so their act and step run
+in the thread pool.
 """
 
 from __future__ import annotations
 
+import asyncio
 import re
 import secrets
 import time
@@ -40,6 +44,8 @@ from api.schemas import (
     StepResponse,
 )
 from api.validation import check_env_id, parse_observation
+from hybrid_agent.executor.batching import ActBatcher, QueueFullError
+from hybrid_agent.planning import PlannedStep
 from hybrid_agent.serving import (
     ActOutcome,
     EpisodeOverError,
@@ -162,6 +168,43 @@ def get_session(session_id: SessionId, sessions: SessionsDep) -> SessionPublic:
     return _public(_session(sessions, session_id), sessions)
 
 
+def _act_request(session_id: str, raw_body: bytes, state: Any) -> tuple[ActRequest, Session, Any]:
+    """The validated body, the session and the observation of an act request."""
+    try:
+        body = ActRequest.model_validate_json(raw_body)
+    except ValidationError as e:
+        raise body_validation_problem(e) from None
+    session = _session(state.sessions, session_id)
+    if not session.client_env:
+        raise ProblemError(409, "this session runs a server-side env: use step", kind="wrong-mode")
+    model = session.model
+    obs = parse_observation(
+        body.observation, body.observation_b64, shape=model.obs_shape, dtype=model.obs_dtype
+    )
+    return body, session, obs
+
+
+def _begin_act(session: Session, body: ActRequest, obs: Any) -> PlannedStep:
+    try:
+        return session.begin_act(
+            obs,
+            reward=body.reward,
+            lives=body.lives,
+            episode_start=body.episode_start,
+            features=body.features,
+        )
+    except ValueError as e:
+        raise ProblemError(422, str(e), kind="invalid-features") from None
+
+
+def _answer(state: Any, session: Session, outcome: ActOutcome, start: float) -> Response:
+    metrics: Metrics = state.metrics
+    metrics.act_latency.labels(session.model.name or "untrained").observe(
+        time.perf_counter() - start
+    )
+    return Response(_decision(session, outcome).model_dump_json(), media_type=JSON)
+
+
 def act(session_id: str, raw_body: bytes, state: Any) -> Response:
     """``POST /v1/sessions/{id}/act``: shared by the route and by :class:`ActFastPath`.
 
@@ -169,40 +212,74 @@ def act(session_id: str, raw_body: bytes, state: Any) -> Response:
     ``app.state`` (what SessionsDep and MetricsDep read too) and answers with pre-serialised
     JSON. Raises :class:`ProblemError` for anything the caller got wrong.
     """
-    try:
-        body = ActRequest.model_validate_json(raw_body)
-    except ValidationError as e:
-        raise body_validation_problem(e) from None
-    sessions: SessionManager = state.sessions
-    metrics: Metrics = state.metrics
-    session = _session(sessions, session_id)
-    if not session.client_env:
-        raise ProblemError(409, "this session runs a server-side env: use step", kind="wrong-mode")
-    model = session.model
-    obs = parse_observation(
-        body.observation, body.observation_b64, shape=model.obs_shape, dtype=model.obs_dtype
-    )
+    return _act_parsed(state, *_act_request(session_id, raw_body, state))
+
+
+def _act_parsed(state: Any, body: ActRequest, session: Session, obs: Any) -> Response:
     start = time.perf_counter()
     with session.lock:
-        try:
-            decision = session.act(
-                obs,
-                reward=body.reward,
-                lives=body.lives,
-                episode_start=body.episode_start,
-                features=body.features,
-            )
-        except ValueError as e:
-            raise ProblemError(422, str(e), kind="invalid-features") from None
-    metrics.act_latency.labels(model.name or "untrained").observe(time.perf_counter() - start)
-    return Response(_decision(session, decision).model_dump_json(), media_type=JSON)
+        planned = _begin_act(session, body, obs)
+        executor = session.agent.executor
+        result = executor.act(
+            obs, planned.strategy, explore=session.agent.explore, features=planned.features
+        )
+        outcome = session.end_act(planned, result)
+    return _answer(state, session, outcome, start)
+
+
+async def act_batched(
+    session_id: str, raw_body: bytes, state: Any, batcher: ActBatcher
+) -> Response:
+    """:func:`act` with the forward pass done by the act batcher, shared with the acts of other
+    sessions of the same model that arrive together (one forward for all of them, off the
+    event loop). Same answers and errors as :func:`act`; 429 when the batcher's queue is full.
+    A session whose lock is taken (a concurrent act of the same session) or that is not
+    batched (:attr:`Session.batched`) is served as :func:`act` serves it."""
+    body, session, obs = _act_request(session_id, raw_body, state)
+    if not session.batched:
+        return _act_parsed(state, body, session, obs)
+    if not session.lock.acquire(blocking=False):
+        # Waiting for the lock on the event loop would stall it: wait in a thread instead.
+        return await run_in_threadpool(act, session_id, raw_body, state)
+    start = time.perf_counter()
+    try:
+        batcher.ensure_room()  # before the session's step begins: a 429 leaves it as it was
+        planned = _begin_act(session, body, obs)
+        future = batcher.submit(
+            session.agent.executor,
+            obs,
+            planned.strategy,
+            session.agent.explore,
+            features=planned.features,
+        )
+    except QueueFullError as e:
+        session.lock.release()
+        raise ProblemError(429, str(e), kind="busy", headers={"Retry-After": "1"}) from None
+    except BaseException:
+        session.lock.release()
+        raise
+    try:
+        result = await asyncio.wrap_future(future)
+    except asyncio.CancelledError:
+        # The client went away. The worker may still be deciding with this session's
+        # executor (its RNG): the lock goes only once the request is done or dropped.
+        future.add_done_callback(lambda _: session.lock.release())
+        raise
+    except BaseException:
+        session.lock.release()
+        raise
+    try:
+        outcome = session.end_act(planned, result)
+    finally:
+        session.lock.release()
+    return _answer(state, session, outcome, start)
 
 
 @router.post(
     "/{session_id}/act",
     name="act_session",
     response_model=Decision,
-    responses=problem_responses(404, 409, 422),
+    responses=problem_responses(404, 409, 422, 429),
     openapi_extra={
         "requestBody": {
             "required": True,
@@ -230,6 +307,9 @@ def _blocks(state: Any, session_id: str) -> bool:
 async def act_off_loop_if_needed(session_id: str, raw_body: bytes, state: Any) -> Response:
     if _blocks(state, session_id):
         return await run_in_threadpool(act, session_id, raw_body, state)
+    batcher: ActBatcher | None = getattr(state, "act_batcher", None)
+    if batcher is not None:
+        return await act_batched(session_id, raw_body, state, batcher)
     return act(session_id, raw_body, state)
 
 

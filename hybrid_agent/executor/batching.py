@@ -189,11 +189,7 @@ class ActBatcher:
         with self._cond:
             if self._closed:
                 raise BatcherClosedError("act batcher: closed; no more requests are served")
-            if len(self._queue) >= self.max_queue:
-                raise QueueFullError(
-                    f"act batcher: queue full ({self.max_queue} requests waiting, "
-                    "max_queue / act_batch_queue); retry later"
-                )
+            self._ensure_room()
             request.arrived = time.monotonic()
             self._queue.append(request)
             self._counts[key] = self._counts.get(key, 0) + 1
@@ -217,6 +213,20 @@ class ActBatcher:
             executor, obs, strategy, explore, temperature=temperature, features=features
         )
         return await asyncio.wrap_future(future)
+
+    def ensure_room(self) -> None:
+        """Raise `QueueFullError` if a request submitted now would be refused: a caller whose
+        request changes state before `submit` (a session's step) asks first. Only `submit`
+        adds to the queue, so from the one thread that submits, the answer holds until then."""
+        with self._cond:
+            self._ensure_room()
+
+    def _ensure_room(self) -> None:
+        if len(self._queue) >= self.max_queue:
+            raise QueueFullError(
+                f"act batcher: queue full ({self.max_queue} requests waiting, "
+                "max_queue / act_batch_queue); retry later"
+            )
 
     @property
     def queued(self) -> int:

@@ -26,7 +26,7 @@ from hybrid_agent.config import Settings
 from hybrid_agent.contracts import PlannerCall, PlannerOptions, Strategy
 from hybrid_agent.envs import env_family, make_env
 from hybrid_agent.executor.executor import ActResult
-from hybrid_agent.planning import Measure, PlanningLoop
+from hybrid_agent.planning import Measure, PlannedStep, PlanningLoop
 from hybrid_agent.serving.agents import close_agent, served_agent
 from hybrid_agent.serving.executors import ResolvedModel
 from hybrid_agent.store.models import new_id
@@ -96,6 +96,14 @@ class Session:
         return self.planner_kind == "llm"
 
     @property
+    def batched(self) -> bool:
+        """Whether the service may batch this session's acts with other sessions' (the act
+        batcher): image observations only, whose CNN forward costs milliseconds that a batch
+        shares (an MLP's tens of microseconds cost less than the hand-off to the batcher's
+        thread), and never when a decision may wait on I/O."""
+        return len(self.model.obs_shape) >= 3 and not self.waits_on_io
+
+    @property
     def step_count(self) -> int:
         """Actions decided in the current episode."""
         return self.loop.step
@@ -125,6 +133,26 @@ class Session:
         (a client-side Atari env has no emulator here to read); strategies' rules use them
         and so does the planner. ValueError names an unknown feature.
         """
+        planned = self.begin_act(
+            obs, reward=reward, lives=lives, episode_start=episode_start, features=features
+        )
+        result = self.agent.executor.act(
+            obs, planned.strategy, explore=self.agent.explore, features=planned.features
+        )
+        return self.end_act(planned, result)
+
+    def begin_act(
+        self,
+        obs: np.ndarray,
+        *,
+        reward: float | None = None,
+        lives: int | None = None,
+        episode_start: bool = False,
+        features: dict[str, float] | None = None,
+    ) -> PlannedStep:
+        """:meth:`act` up to the executor's decision: the planning step for ``obs``. Who calls
+        it decides with ``self.agent.executor`` (alone, or batched with other sessions' acts:
+        the act batcher) and then calls :meth:`end_act`, all under ``self.lock``."""
         if features is not None:  # before anything changes: a refused act changes nothing
             self.loop.check_features(features)
         if episode_start and self.step_count > 0:
@@ -137,9 +165,12 @@ class Session:
         )
         if reward is not None:
             self.episode_return += float(reward)
-        decision = self._decide(obs)
-        self.loop.taken(decision.result.action)
-        return decision
+        return self.loop.before_step()
+
+    def end_act(self, planned: PlannedStep, result: ActResult) -> ActOutcome:
+        """The rest of :meth:`act` once the executor decided ``result`` for ``planned``."""
+        self.loop.taken(result.action)
+        return ActOutcome(result, planned.step, planned.strategy, planned.source)
 
     def step(self, action: int | None = None) -> StepOutcome:
         """Act on the server env (``action`` overrides the executor's choice) and step it."""
