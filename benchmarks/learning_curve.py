@@ -91,6 +91,19 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--random-episodes", type=positive_int, default=30, help="when measuring it here"
     )
     p.add_argument("--plot-only", action="store_true", help="redraw the PNG from the CSV")
+    p.add_argument(
+        "--planner",
+        choices=("none", "rules"),
+        default="none",
+        help="'rules': the rules planner's strategies steer the training episodes (sync, every "
+        "100 steps) -- with --set guide_margin=M the executor also learns their rules' actions; "
+        "evaluations always play the executor alone",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue a stopped run in --out from its newest checkpoint (the CSV keeps its rows)",
+    )
     return p.parse_args(argv)
 
 
@@ -174,7 +187,7 @@ def plot(rows: list[EvalRow], baseline: dict[str, Any], path: Path, title: str) 
 def train(
     args: argparse.Namespace, baseline: dict[str, Any], csv_path: Path, png_path: Path, title: str
 ) -> list[EvalRow]:
-    from hybrid_agent.executor import DQN
+    from hybrid_agent.executor import DQN, latest_checkpoint
     from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES, PRESET_ENVS
 
     # This script evaluates on its own schedule; the preset's checkpoints stay on.
@@ -188,14 +201,22 @@ def train(
     )
     if args.max_episode_steps is not None:
         env_overrides["max_episode_steps"] = args.max_episode_steps
-    dqn = DQN(
-        config=config,
-        env_id=args.env_id,
-        seed=args.seed,
-        env_overrides=env_overrides,
-        run_dir=args.out / "run",
-    )
     rows: list[EvalRow] = []
+    if args.resume:
+        found = latest_checkpoint(args.out / "run")
+        if found is None:
+            raise SystemExit(f"--resume: no resumable checkpoint under {args.out}/run/checkpoints")
+        dqn = DQN.load(found, resume=True, run_dir=args.out / "run")
+        rows = [r for r in read_rows(csv_path) if r.step <= dqn.num_timesteps]
+        log(f"[learning_curve] resumed at step {dqn.num_timesteps} from {found}")
+    else:
+        dqn = DQN(
+            config=config,
+            env_id=args.env_id,
+            seed=args.seed,
+            env_overrides=env_overrides,
+            run_dir=args.out / "run",
+        )
     clock = TrainClock()
 
     def evaluate(step: int, episodes: int) -> None:
@@ -225,8 +246,20 @@ def train(
         if progress.step % args.eval_every == 0 and progress.step < args.steps:
             evaluate(progress.step, args.eval_episodes)
 
-    evaluate(0, args.eval_episodes)
-    dqn.learn(args.steps, callback=on_step, progress_bar=True)
+    strategist = None
+    if args.planner == "rules":
+        from hybrid_agent.planner.rules import RulesPlanner
+        from hybrid_agent.training.strategist import PlanningStrategist
+
+        strategist = PlanningStrategist.for_dqn(dqn, RulesPlanner())
+    if not rows:
+        evaluate(0, args.eval_episodes)
+    try:
+        remaining = max(args.steps - dqn.num_timesteps, 0)
+        dqn.learn(remaining, callback=on_step, progress_bar=True, strategist=strategist)
+    finally:
+        if strategist is not None:
+            strategist.close()
     evaluate(dqn.num_timesteps, args.final_eval_episodes)
     return rows
 
@@ -252,8 +285,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows = read_rows(csv_path)
         plot(rows, baseline, png_path, title)
     else:
-        if csv_path.exists():
-            raise SystemExit(f"{csv_path} exists: pick another --out, or --plot-only to redraw")
+        if csv_path.exists() and not args.resume:
+            raise SystemExit(
+                f"{csv_path} exists: pick another --out, --resume, or --plot-only to redraw"
+            )
         rows = train(args, baseline, csv_path, png_path, title)
     print_table(
         title,
