@@ -12,10 +12,18 @@ request). The load generator is a minimal HTTP/1.1 client on asyncio streams, so
 numbers measure the service rather than a client library's overhead; every answer's status is
 checked. Latency is per request, from writing it to having read the whole answer.
 
-CartPole uses the shipped ``cartpole-dqn`` executor when it is registered (an untrained MLP of
-the same preset otherwise); Video Pinball uses an untrained dueling Nature CNN of the
-``videopinball`` preset, the same network a trained one would have.
-Targets (issue 4) at 8 clients on CartPole: p50 <= 3 ms, p99 <= 10 ms, >= 500 requests/s.
+CartPole uses the shipped ``cartpole-dqn`` executor and Video Pinball the shipped
+``videopinball-dqn`` (a dueling Nature CNN) when they are registered, an untrained network of
+the same preset otherwise.
+
+``--batching on off`` (the default) runs every case against two servers one after the other:
+one with the act batcher (the default settings: acts of different sessions of one CNN model
+that arrive together share one forward, ``hybrid_agent/executor/batching.py``) and one without
+it (``HYBRID_AGENT_ACT_BATCH_MAX=1``: one forward per request on the event loop, as before the
+batcher), and prints each batched case's req/s and p99 as a ratio of the unbatched one.
+Targets at 8 clients on CartPole (issue 4): p50 <= 3 ms, p99 <= 10 ms, >= 500 requests/s.
+Targets of the batched Video Pinball path (issue 13): >= 3x the unbatched req/s at 8 and 32
+clients, p99 <= 20 ms at 8 clients; CartPole at 1 client no slower than unbatched.
 """
 
 from __future__ import annotations
@@ -40,6 +48,8 @@ from benchmarks.common import REPO_ROOT, describe, emit_json, log, machine_info,
 
 ENVS = {"cartpole": "CartPole-v1", "vp": "ALE/VideoPinball-v5"}
 TARGETS = {"clients": 8, "p50_ms": 3.0, "p99_ms": 10.0, "rps": 500.0}
+BATCHED_TARGETS = {"vp_rps_ratio": 3.0, "vp_p99_ms_8_clients": 20.0, "cartpole_1_client_ratio": 1.0}
+MODES = {"on": {}, "off": {"HYBRID_AGENT_ACT_BATCH_MAX": "1"}}
 
 
 def free_port() -> int:
@@ -48,8 +58,15 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_server(data_dir: Path, port: int) -> subprocess.Popen[bytes]:
-    env = {**os.environ, "HYBRID_AGENT_TORCH_THREADS": "1", "HYBRID_AGENT_DATA_DIR": str(data_dir)}
+def start_server(
+    data_dir: Path, port: int, extra_env: dict[str, str] | None = None
+) -> subprocess.Popen[bytes]:
+    env = {
+        **os.environ,
+        "HYBRID_AGENT_TORCH_THREADS": "1",
+        "HYBRID_AGENT_DATA_DIR": str(data_dir),
+        **(extra_env or {}),
+    }
     command = [sys.executable, "-m", "api.cli", "serve", "--port", str(port)]
     proc = subprocess.Popen([*command, "--log-level", "warning"], cwd=REPO_ROOT, env=env)
     deadline = time.monotonic() + 120
@@ -202,29 +219,86 @@ async def measure(
     }
 
 
+def run_cases(args: argparse.Namespace, mode: str) -> list[dict[str, Any]]:
+    """Every (env, clients) case against a fresh server with act batching ``mode``."""
+    port = free_port()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="service-latency-") as tmp:
+        server = start_server(Path(tmp) / "data", port, MODES[mode])
+        try:
+            for name in args.envs:
+                for n in args.clients:
+                    log(f"batching {mode}, {name}: {n} clients for {args.seconds:g} s ...")
+                    row = asyncio.run(measure(port, ENVS[name], n, args.seconds, server.pid))
+                    rows.append({"batching": mode, **row})
+        finally:
+            server.terminate()
+            server.wait(timeout=60)
+    return rows
+
+
+def ratios(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each batched case beside the unbatched one of the same env and client count."""
+    off = {(r["env_id"], r["clients"]): r for r in rows if r["batching"] == "off"}
+    out = []
+    for r in rows:
+        peer = off.get((r["env_id"], r["clients"]))
+        if r["batching"] == "on" and peer is not None:
+            out.append(
+                {
+                    "env_id": r["env_id"],
+                    "clients": r["clients"],
+                    "rps_ratio": r["rps"] / peer["rps"],
+                    "p99_ms_on": r["p99_ms"],
+                    "p99_ms_off": peer["p99_ms"],
+                }
+            )
+    return out
+
+
+def batched_verdict(compared: list[dict[str, Any]]) -> bool | None:
+    vp = {c["clients"]: c for c in compared if c["env_id"] == ENVS["vp"]}
+    cartpole = {c["clients"]: c for c in compared if c["env_id"] == ENVS["cartpole"]}
+    if not ({8, 32} <= vp.keys() and 1 in cartpole):
+        return None  # not every case of the targets was run
+    return (
+        all(vp[n]["rps_ratio"] >= BATCHED_TARGETS["vp_rps_ratio"] for n in (8, 32))
+        and vp[8]["p99_ms_on"] <= BATCHED_TARGETS["vp_p99_ms_8_clients"]
+        and cartpole[1]["rps_ratio"] >= BATCHED_TARGETS["cartpole_1_client_ratio"]
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, nargs="+", default=[1, 8, 32])
     parser.add_argument("--seconds", type=float, default=5.0, help="Measured time per case.")
     parser.add_argument("--envs", nargs="+", choices=sorted(ENVS), default=["cartpole", "vp"])
+    parser.add_argument(
+        "--batching",
+        nargs="+",
+        choices=sorted(MODES),
+        default=["on", "off"],
+        help="servers to measure: with the act batcher (on), without it (off), or both",
+    )
     args = parser.parse_args()
-    port = free_port()
-    with tempfile.TemporaryDirectory(prefix="service-latency-") as tmp:
-        server = start_server(Path(tmp) / "data", port)
-        try:
-            rows = []
-            for name in args.envs:
-                for n in args.clients:
-                    log(f"{name}: {n} clients for {args.seconds:g} s ...")
-                    rows.append(asyncio.run(measure(port, ENVS[name], n, args.seconds, server.pid)))
-        finally:
-            server.terminate()
-            server.wait(timeout=60)
+    rows = [row for mode in args.batching for row in run_cases(args, mode)]
     print_table(
         "POST /v1/sessions/{id}/act over HTTP (closed loop, keep-alive, one session per client)",
-        ["env", "model", "clients", "requests", "p50 ms", "p99 ms", "mean ms", "req/s", "cpu us"],
+        [
+            "batching",
+            "env",
+            "model",
+            "clients",
+            "requests",
+            "p50 ms",
+            "p99 ms",
+            "mean ms",
+            "req/s",
+            "cpu us",
+        ],
         [
             [
+                r["batching"],
                 r["env_id"],
                 r["model"] or "untrained",
                 r["clients"],
@@ -238,8 +312,24 @@ def main() -> None:
             for r in rows
         ],
     )
+    compared = ratios(rows)
+    if compared:
+        print_table(
+            "batched vs unbatched, same run",
+            ["env", "clients", "req/s ratio", "p99 ms on", "p99 ms off"],
+            [
+                [c["env_id"], c["clients"], c["rps_ratio"], c["p99_ms_on"], c["p99_ms_off"]]
+                for c in compared
+            ],
+        )
     target_row = next(
-        (r for r in rows if r["env_id"] == ENVS["cartpole"] and r["clients"] == TARGETS["clients"]),
+        (
+            r
+            for r in rows
+            if r["env_id"] == ENVS["cartpole"]
+            and r["clients"] == TARGETS["clients"]
+            and r["batching"] == args.batching[0]
+        ),
         None,
     )
     meets = None
@@ -255,8 +345,11 @@ def main() -> None:
             "machine": machine_info(threads=1),
             "seconds_per_case": args.seconds,
             "results": rows,
+            "batched_vs_unbatched": compared,
             "targets": TARGETS,
+            "batched_targets": BATCHED_TARGETS,
             "meets_targets_cartpole_8_clients": meets,
+            "meets_batched_targets": batched_verdict(compared),
         }
     )
 
