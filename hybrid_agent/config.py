@@ -45,6 +45,15 @@ class PlannerSettings(BaseModel):
         le=64_000_000,
         description="Largest reply body read from the endpoint; a larger one falls back.",
     )
+    max_concurrent_calls: int = Field(
+        8,
+        ge=1,
+        le=1024,
+        description=(
+            "LLM calls in flight at once across the service (episodes, sessions, analyses; a "
+            "job worker has its own); a call past it answers with rules at once (`busy`)."
+        ),
+    )
     budget_calls: int | None = Field(
         None, ge=0, description="Calls allowed per planner instance; then rules answer."
     )

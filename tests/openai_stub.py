@@ -17,7 +17,8 @@ or as a pytest fixture, importing it into a test module (pytest finds it by its 
 
 Each POST to ``.../chat/completions`` takes the next scripted reply; when the script is empty,
 ``stub.default`` answers (when set), else a 500 saying the script is exhausted. A reply may also
-be a function of the request body, for servers that must answer whatever is asked.
+be a function of the request body, for servers that must answer whatever is asked. A reply
+with ``hold=event`` stays open until the test sets the event (calls kept in flight).
 """
 
 from __future__ import annotations
@@ -50,9 +51,13 @@ class Reply:
     delay_s: float = 0.0  # wait before answering (for deadline tests)
     headers: dict[str, str] = field(default_factory=dict)
     chunked: bool = False  # send a str body in 64 KiB chunks, without Content-Length
+    # Hold the reply until this event is set (for tests that need calls in flight; the server
+    # keeps answering other requests meanwhile). Held at most HOLD_LIMIT_S.
+    hold: threading.Event | None = None
 
 
 ReplyFn = Callable[[dict[str, Any]], Reply]
+HOLD_LIMIT_S = 120.0  # a held reply is sent after this even if the test never releases it
 
 
 def chat_reply(
@@ -162,6 +167,8 @@ class OpenAIStub:
             reply = reply(body if isinstance(body, dict) else {})
         if reply.delay_s:
             await asyncio.sleep(reply.delay_s)
+        if reply.hold is not None:
+            await asyncio.to_thread(reply.hold.wait, HOLD_LIMIT_S)
         if isinstance(reply.body, str) and reply.chunked:
             data = reply.body.encode()
             chunks = (data[i : i + 65536] for i in range(0, len(data), 65536))

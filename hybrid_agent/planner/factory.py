@@ -7,7 +7,7 @@ from typing import get_args
 
 from hybrid_agent.config import PlannerSettings
 from hybrid_agent.contracts import Planner, PlannerKind
-from hybrid_agent.planner.llm import LLMPlanner
+from hybrid_agent.planner.llm import LLMPlanner, shared_call_slots
 from hybrid_agent.planner.rules import RulesPlanner
 
 PLANNER_KINDS: tuple[str, ...] = get_args(PlannerKind)
@@ -19,11 +19,18 @@ def make_planner(
     """The backend ``kind`` (default ``settings.kind``): ``rules`` or ``llm``.
 
     ``cache_dir`` (default ``settings.cache_dir``) holds the LLM reply cache; with neither set
-    the LLM planner keeps no cache. Unknown kinds raise ``ValueError`` naming the kind.
+    the LLM planner keeps no cache. Every LLM planner made from one ``settings`` object shares
+    its ``max_concurrent_calls`` slots (:func:`~hybrid_agent.planner.llm.shared_call_slots`):
+    that is the service's cap on LLM calls in flight. Unknown kinds raise ``ValueError`` naming
+    the kind.
     """
     kind = settings.kind if kind is None else kind
     if kind == "rules":
         return RulesPlanner()
     if kind == "llm":
-        return LLMPlanner(settings=settings, cache_dir=cache_dir or settings.cache_dir)
+        return LLMPlanner(
+            settings=settings,
+            cache_dir=cache_dir or settings.cache_dir,
+            slots=shared_call_slots(settings),
+        )
     raise ValueError(f"unknown planner kind {kind!r}; expected one of {', '.join(PLANNER_KINDS)}")

@@ -4,6 +4,11 @@ One planner call goes like this (every step recorded in its :class:`PlannerCall`
 
 1. Budget: when the calls or tokens allowed to this instance are spent -> rules, ``budget``.
 2. Reply cache: a hit returns the stored answer, ``cache_hit=True``, no HTTP.
+   Service cap: a call then takes one of the ``max_concurrent_calls`` slots that every planner
+   built from one settings object shares (:class:`CallSlots`; the factory hands them out, so
+   all the episodes, sessions and analyses of a service share them). It never waits for one:
+   with every slot taken it answers with rules at once, ``busy``, and no HTTP is sent. The
+   slot is held until the call ends, retries and re-ask included.
 3. Request with ``response_format`` ``json_schema`` (strict; see :mod:`.wire`). A 400 answer
    means the server lacks schema support: the same request goes again as ``json_object`` with
    the schema in the system prompt, and once that works the instance keeps using JSON mode.
@@ -18,7 +23,7 @@ One planner call goes like this (every step recorded in its :class:`PlannerCall`
    falls back. A refusal falls back without a re-ask.
 
 A fallback answers with the rules planner's answer for the same input. Fallback reasons:
-``budget``, ``timeout``, ``rate_limited``, ``server_error: <status>``,
+``budget``, ``busy: ...``, ``timeout``, ``rate_limited``, ``server_error: <status>``,
 ``retry_after_too_long: ...``, ``unreachable: ...``, ``http_<status>: ...``, ``refusal: ...``,
 ``bad_response: ...``, ``invalid: ...``.
 
@@ -36,6 +41,7 @@ import logging
 import math
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -134,6 +140,63 @@ def retry_after_s(value: str | None) -> float | None:
     return None if math.isnan(seconds) else max(0.0, seconds)
 
 
+class CallSlots:
+    """At most ``limit`` LLM calls in flight at once; :meth:`take` never waits.
+
+    A full house means the endpoint is already as busy as the service lets it be: a caller
+    that can't get a slot answers with rules rather than queueing behind calls that may each
+    take ``2 * (max_retries + 1) * timeout_s`` — so no thread, and never the event loop, waits
+    here.
+    """
+
+    def __init__(self, limit: int) -> None:
+        if limit < 1:
+            raise ValueError(f"max_concurrent_calls must be at least 1, not {limit}")
+        self.limit = limit
+        self._lock = threading.Lock()
+        self._in_flight = 0
+
+    @property
+    def in_flight(self) -> int:
+        with self._lock:
+            return self._in_flight
+
+    def take(self) -> bool:
+        """Take a slot if one is free (then :meth:`give_back` it); False when all are taken."""
+        with self._lock:
+            if self._in_flight >= self.limit:
+                return False
+            self._in_flight += 1
+            return True
+
+    def give_back(self) -> None:
+        with self._lock:
+            if self._in_flight <= 0:
+                raise RuntimeError("give_back without a slot taken")
+            self._in_flight -= 1
+
+
+_SHARED_SLOTS: dict[int, CallSlots] = {}
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_call_slots(settings: PlannerSettings) -> CallSlots:
+    """The slots shared by every planner built from this ``settings`` object.
+
+    A service builds its settings once and hands the same ``settings.planner`` to every
+    planner it makes, so this is the per-service cap; another service in the same process (a
+    test's second app) has its own settings object and its own slots. The entry goes with
+    the settings object.
+    """
+    key = id(settings)
+    with _SHARED_LOCK:
+        slots = _SHARED_SLOTS.get(key)
+        if slots is None:
+            slots = _SHARED_SLOTS[key] = CallSlots(settings.max_concurrent_calls)
+            weakref.finalize(settings, _SHARED_SLOTS.pop, key, None)
+    return slots
+
+
 def prompt_hash(messages: list[prompts.Message]) -> str:
     blob = json.dumps(messages, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -143,7 +206,9 @@ class LLMPlanner:
     """Planner over an OpenAI-compatible endpoint, with the rules planner as its fallback.
 
     Thread-safe: the agent loop calls it from a worker thread; budget counters are shared by
-    all calls of one instance.
+    all calls of one instance. ``slots`` bounds the calls in flight (default: this instance's
+    own ``settings.max_concurrent_calls``; :func:`~hybrid_agent.planner.factory.make_planner`
+    passes the service's shared ones).
     """
 
     name = "llm"
@@ -155,8 +220,10 @@ class LLMPlanner:
         cache_dir: Path | None = None,
         rules: RulesPlanner | None = None,
         client: httpx.Client | None = None,
+        slots: CallSlots | None = None,
     ) -> None:
         self.settings = settings
+        self.slots = slots or CallSlots(settings.max_concurrent_calls)
         self.rules = rules or RulesPlanner()
         self.cache = ReplyCache(cache_dir) if cache_dir is not None else None
         headers = {}
@@ -246,6 +313,13 @@ class LLMPlanner:
         reason = None
         if cached is not None:
             value = cached
+        elif not self.slots.take():
+            value, outcome = fallback(), "fallback"
+            reason = (
+                f"busy: {self.slots.limit} LLM calls already in flight "
+                "(planner.max_concurrent_calls)"
+            )
+            log.info("llm planner %s answered with rules: %s", capability, reason)
         else:
             try:
                 value, outcome = self._ask(answer_model, messages, schema, check, tally)
@@ -258,6 +332,8 @@ class LLMPlanner:
                 value, outcome, reason = fallback(), "fallback", f"bad_response: {type(e).__name__}"
             else:
                 self._remember(key, value)
+            finally:
+                self.slots.give_back()
         call = PlannerCall(
             capability=capability,
             backend="llm",
