@@ -5,13 +5,13 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test lint chromium firefox clean
+.PHONY: install run test lint chromium firefox postgresql clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ".[dev,bench,tensorboard,ray]"
+	$(PY) -m pip install -q -e ".[dev,postgres,bench,tensorboard,ray]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -37,7 +37,15 @@ firefox:
 	  [ "$$(id -u)" != 0 ] || { apt-get update -q && \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q firefox-esr; }
 
-test: lint chromium firefox
+# The store, API and jobs tests run on SQLite and on PostgreSQL: they start a throwaway cluster
+# with Debian's server binaries (/usr/lib/postgresql/*/bin). Installed when missing and we are
+# root; otherwise nothing (the PostgreSQL runs skip, saying how to install it).
+postgresql:
+	@ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1 || command -v initdb >/dev/null 2>&1 || \
+	  [ "$$(id -u)" != 0 ] || { apt-get update -q && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q postgresql; }
+
+test: lint chromium firefox postgresql
 	$(VENV)/bin/pytest
 
 clean:

@@ -1,9 +1,10 @@
 """The app factory: ``create_app(settings)`` builds the FastAPI app with its lifespan.
 
-The lifespan opens the store (running migrations), marks episodes a previous run left behind
-as failed and deletes orphaned artifacts, registers the shipped and ``models_dir`` executors,
-starts the episode runner (a thread pool: episodes never run on the event loop) and the session
-manager, then enters the hooks listed in ``api.routers.LIFESPANS``.
+The lifespan opens the store (running migrations), takes this instance's lease, marks episodes
+a previous run left behind as failed and deletes orphaned artifacts, registers the shipped and
+``models_dir`` executors, starts the episode runner (a thread pool: episodes never run on the
+event loop) and the session manager, then enters the hooks listed in ``api.routers.LIFESPANS``.
+While it runs it renews the lease and fails the episodes of instances whose lease ran out.
 """
 
 from __future__ import annotations
@@ -28,7 +29,13 @@ from api.routers.sessions import ActFastPath
 from hybrid_agent.config import Settings, get_settings
 from hybrid_agent.executor.batching import ActBatcher
 from hybrid_agent.serving import EpisodeRunner, ExecutorCache, SessionManager, register_models
-from hybrid_agent.store import EpisodeRepository, ModelRegistry, open_store
+from hybrid_agent.store import (
+    EpisodeRepository,
+    InstanceRepository,
+    ModelRegistry,
+    Store,
+    open_store,
+)
 from hybrid_agent.store.episodes import new_owner
 
 log = logging.getLogger(__name__)
@@ -38,6 +45,22 @@ VIDEO_PINBALL = "ALE/VideoPinball-v5"
 def _operation_id(route: APIRoute) -> str:
     # Stable operation ids for generated clients: the route's name (unique per app).
     return route.name
+
+
+async def _keep_lease(store: Store, owner: str, lease_s: float) -> None:
+    """Renew this instance's lease, and fail the episodes of instances whose lease ran out
+    (another host's, or one killed without its shutdown): store/instances.py."""
+    instances, episodes = InstanceRepository(store), EpisodeRepository(store)
+    while True:
+        await asyncio.sleep(lease_s / 3)
+        try:
+            await asyncio.to_thread(instances.beat, owner)
+            failed = await asyncio.to_thread(episodes.fail_abandoned, owner=owner, lease_s=lease_s)
+            if failed:
+                log.info("%d episodes of instances whose lease expired failed", failed)
+            await asyncio.to_thread(instances.forget_expired, lease_s=lease_s)
+        except Exception:  # a passing database error must not end the lease for good
+            log.exception("renewing the instance lease failed")
 
 
 async def _expire_sessions(sessions: SessionManager, metrics: Metrics) -> None:
@@ -57,9 +80,12 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     store = open_store(settings)
     app.state.store = store
     owner = new_owner()
-    failed, removed = EpisodeRepository(store).recover(owner=owner)
+    InstanceRepository(store).beat(owner)
+    failed, removed = EpisodeRepository(store).recover(
+        owner=owner, lease_s=settings.instance_lease_s
+    )
     if failed or removed:
-        log.info("recovered: %d interrupted episodes failed, %d orphans removed", failed, removed)
+        log.info("recovered: %d interrupted episodes failed, orphans removed: %s", failed, removed)
     registry = ModelRegistry(store)
     names, app.state.models_skipped = register_models(registry, settings)
     log.info("executors registered: %s", ", ".join(names) or "none")
@@ -94,6 +120,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         else None
     )
     expiry = asyncio.create_task(_expire_sessions(sessions, app.state.metrics))
+    lease = asyncio.create_task(_keep_lease(store, owner, settings.instance_lease_s))
     try:
         async with AsyncExitStack() as hooks:
             for hook in LIFESPANS:
@@ -109,10 +136,12 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     finally:
         app.state.ready = False
         expiry.cancel()
+        lease.cancel()
         sessions.close_all()
         if batcher is not None:
             await asyncio.to_thread(batcher.close)
         await asyncio.to_thread(runner.stop)
+        await asyncio.to_thread(InstanceRepository(store).leave, owner)
         store.close()
 
 

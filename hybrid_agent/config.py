@@ -29,7 +29,12 @@ class PlannerSettings(BaseModel):
         "http://127.0.0.1:11434/v1",
         description="OpenAI-compatible base URL; `/chat/completions` is appended.",
     )
-    model: str = Field("llama3.1", description="Model name sent to the endpoint.")
+    model: str = Field(
+        "llama3.1",
+        min_length=1,
+        max_length=128,  # stored with every planner call (a 128-character column)
+        description="Model name sent to the endpoint.",
+    )
     api_key: SecretStr | None = Field(None, description="Bearer token, if the endpoint needs one.")
     timeout_s: float = Field(10.0, gt=0, le=600, description="Deadline for one HTTP call.")
     max_retries: int = Field(2, ge=0, le=10, description="Retries on 429, 5xx and timeouts.")
@@ -137,6 +142,24 @@ class Settings(BaseSettings):
     act_batch_queue: int = Field(
         1024, ge=1, le=100_000, description="Act requests waiting for a forward at once; then 429."
     )
+    job_stale_after_s: float = Field(
+        30.0,
+        ge=6,  # workers beat every 2 s: a few missed beats are not yet a lost worker
+        le=3600,
+        description=(
+            "A running job whose worker hasn't beaten for this long, and which no worker of "
+            "this instance runs, is lost: requeued to resume from its checkpoint."
+        ),
+    )
+    instance_lease_s: float = Field(
+        30.0,
+        ge=1,
+        le=3600,
+        description=(
+            "A service instance renews its lease every third of this; once another instance "
+            "sharing the database sees it expired, it fails the episodes that one left."
+        ),
+    )
 
     @field_validator("data_dir")
     @classmethod
@@ -180,8 +203,14 @@ class Settings(BaseSettings):
         return self.planner.cache_dir or self.data_dir / "planner_cache"
 
     def secrets(self) -> list[str]:
-        """Every secret these settings hold: API keys, the planner's key and URL password."""
-        return [k.get_secret_value() for k in self.api_keys] + self.planner.secrets()
+        """Every secret these settings hold: API keys, the planner's key and URL password, the
+        database password."""
+        keys = [k.get_secret_value() for k in self.api_keys] + self.planner.secrets()
+        try:
+            password = urlsplit(self.database_url).password if self.database_url else None
+        except ValueError:
+            password = None
+        return keys + ([password] if password else [])
 
 
 REDACTED = "[redacted]"

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+import db_backends
 import httpx
 import pytest
 import uvicorn
@@ -49,8 +50,11 @@ class LiveServer:
 
 
 def server_settings_for(tmp_path: Path, **overrides: Any) -> Settings:
-    """Settings for a test server: data under ``tmp_path/data``, one torch thread."""
+    """Settings for a test server: data under ``tmp_path/data``, one torch thread, and the
+    database of the module's backend for that directory (``db_backends.current()``: the SQLite
+    file there, or a PostgreSQL database of its own — the same one when asked again)."""
     overrides.setdefault("torch_threads", 1)
+    overrides.setdefault("database_url", db_backends.current().url_for(tmp_path / "data"))
     return get_settings(data_dir=tmp_path / "data", **overrides)
 
 

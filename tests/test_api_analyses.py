@@ -6,6 +6,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
+from db_backends import Databases
 from openai_stub import OpenAIStub, chat_reply
 from server_fixture import LiveServer, run_server, server_settings_for, wait_episode
 
@@ -26,7 +27,9 @@ def stub() -> Iterator[OpenAIStub]:
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory, stub: OpenAIStub) -> Iterator[LiveServer]:
+def server(
+    tmp_path_factory: pytest.TempPathFactory, stub: OpenAIStub, database: Databases
+) -> Iterator[LiveServer]:
     planner = PlannerSettings(base_url=stub.base_url, max_retries=0, timeout_s=5)
     settings = server_settings_for(tmp_path_factory.mktemp("analyses"), planner=planner)
     with run_server(settings) as s:

@@ -9,6 +9,7 @@ from typing import Any
 
 import httpx
 import pytest
+from db_backends import Databases
 from openai_stub import OpenAIStub, chat_reply, openai_stub_fixture
 from PIL import Image
 from server_fixture import (
@@ -26,7 +27,7 @@ PROBLEM = "application/problem+json"
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+def server(tmp_path_factory: pytest.TempPathFactory, database: Databases) -> Iterator[LiveServer]:
     tmp = tmp_path_factory.mktemp("episodes")
     settings = server_settings_for(tmp, max_body_bytes=4096)
     write_random_checkpoint(settings.models_dir / "cp-random", "CartPole-v1", seed=1)

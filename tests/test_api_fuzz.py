@@ -15,6 +15,7 @@ from typing import Any
 
 import httpx
 import pytest
+from db_backends import Databases
 from server_fixture import LiveServer, run_server, server_settings_for
 
 PROBLEM = "application/problem+json"
@@ -89,7 +90,7 @@ ACT_BODIES: list[bytes] = [
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+def server(tmp_path_factory: pytest.TempPathFactory, database: Databases) -> Iterator[LiveServer]:
     with run_server(server_settings_for(tmp_path_factory.mktemp("fuzz"))) as live:
         yield live
 

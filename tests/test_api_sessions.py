@@ -14,6 +14,7 @@ import httpx
 import numpy as np
 import pytest
 import torch
+from db_backends import Databases
 from server_fixture import LiveServer, run_server, server_settings_for, write_random_checkpoint
 
 from api.app import create_app
@@ -24,7 +25,7 @@ PROBLEM = "application/problem+json"
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+def server(tmp_path_factory: pytest.TempPathFactory, database: Databases) -> Iterator[LiveServer]:
     settings = server_settings_for(tmp_path_factory.mktemp("sessions"))
     write_random_checkpoint(settings.models_dir / "cp-test", "CartPole-v1", seed=7)
     with run_server(settings) as live:

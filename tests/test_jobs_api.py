@@ -11,6 +11,7 @@ from typing import Any
 
 import httpx
 import pytest
+from db_backends import Databases
 from fastapi import FastAPI
 from server_fixture import LiveServer, poll, run_server, server_settings_for, wait_episode
 
@@ -33,7 +34,9 @@ def fast_app(settings: Settings) -> FastAPI:
 
 
 @pytest.fixture(scope="module")
-def shared_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+def shared_server(
+    tmp_path_factory: pytest.TempPathFactory, database: Databases
+) -> Iterator[LiveServer]:
     settings = server_settings_for(tmp_path_factory.mktemp("jobs_api"))
     with run_server(settings, app_factory=fast_app) as server:
         yield server

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import pytest
+from db_backends import Databases
 
 from hybrid_agent.config import Settings, get_settings
 from hybrid_agent.store import JobRow, ModelRegistry, Store, open_store
@@ -319,8 +320,51 @@ def test_event_seq_is_dense_under_concurrent_writers(store: Store) -> None:
     assert seqs == list(range(1, 102))  # the "queued" status event + 100
 
 
+def test_racing_supervisors_claim_each_job_exactly_once(settings: Settings) -> None:
+    # Four stores (own engines and connections, as four service instances have) claim the same
+    # queued jobs at once: every job goes to exactly one of them, as attempt 1.
+    import threading
+
+    stores = [open_store(settings) for _ in range(4)]
+    repo = JobRepository(stores[0])
+    job_ids = [submit(repo, env_id="CartPole-v1", total_steps=1_000) for _ in range(12)]
+    start = threading.Barrier(len(stores))
+    wins: list[tuple[str, int]] = []
+    errors: list[BaseException] = []
+
+    def claim_all(store: Store) -> None:
+        start.wait()
+        mine = JobRepository(store)
+        try:
+            for job_id in job_ids:
+                attempt = mine.claim(job_id)
+                if attempt is not None:
+                    wins.append((job_id, attempt))
+        except BaseException as e:
+            errors.append(e)
+
+    threads = [threading.Thread(target=claim_all, args=(s,)) for s in stores]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    try:
+        assert errors == []
+        assert sorted(wins) == sorted((job_id, 1) for job_id in job_ids)
+        for job_id in job_ids:
+            statuses = [e.data for e in repo.events(job_id, types=["status"])]
+            assert statuses == [{"status": "queued"}, {"status": "running", "attempt": 1}]
+            assert [e.seq for e in repo.events(job_id)] == [1, 2]
+    finally:
+        for s in stores:
+            s.close()
+
+
 def test_train_command_runs_a_curriculum_file_through_the_job_system(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+    database: Databases,
 ) -> None:
     import json
 
@@ -333,6 +377,9 @@ def test_train_command_runs_a_curriculum_file_through_the_job_system(
     curriculum = tmp_path / "curriculum.json"
     curriculum.write_text(json.dumps({"stages": stages}))
     monkeypatch.setenv("HYBRID_AGENT_DATA_DIR", str(tmp_path / "cli-data"))
+    url = database.url_for(tmp_path / "cli-data")
+    if url is not None:
+        monkeypatch.setenv("HYBRID_AGENT_DATABASE_URL", url)
     monkeypatch.setenv("HYBRID_AGENT_TORCH_THREADS", "1")
     argv = ["train", "--preset", "cartpole", "--set", "learning_starts=100"]
     argv += ["--set", "buffer_size=5000", "--total-steps", "1000"]
@@ -372,12 +419,15 @@ def test_workers_get_the_planner_key_but_not_the_http_api_keys(tmp_path: Path) -
     assert received.planner.api_key.get_secret_value() == llm_key
 
 
-def test_failed_job_error_text_is_scrubbed_of_secrets(tmp_path: Path, monkeypatch: Any) -> None:
+def test_failed_job_error_text_is_scrubbed_of_secrets(
+    tmp_path: Path, monkeypatch: Any, database: Databases
+) -> None:
     from hybrid_agent.training import worker
 
     llm_key = "sk-llm-key-0123456789"
     settings = get_settings(
         data_dir=tmp_path / "data",
+        database_url=database.url_for(tmp_path / "data"),
         planner={"api_key": llm_key, "base_url": "http://user:url-password-42@127.0.0.1:1/v1"},
     )
     store = open_store(settings)

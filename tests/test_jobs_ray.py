@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import ray
+from db_backends import Databases
 
 from hybrid_agent.config import get_settings
 from hybrid_agent.store import ModelRegistry, open_store
@@ -26,8 +27,16 @@ def local_ray() -> Iterator[None]:
     ray.shutdown()
 
 
-def test_ray_backend_runs_a_job_end_to_end(local_ray: None, tmp_path: Path) -> None:
-    settings = get_settings(data_dir=tmp_path / "data", job_backend="ray", torch_threads=1)
+def test_ray_backend_runs_a_job_end_to_end(
+    local_ray: None, tmp_path: Path, database: Databases
+) -> None:
+    data_dir = tmp_path / "data"
+    settings = get_settings(
+        data_dir=data_dir,
+        database_url=database.url_for(data_dir),
+        job_backend="ray",
+        torch_threads=1,
+    )
     store = open_store(settings)
     repo = JobRepository(store)
     spec = JobSpec(

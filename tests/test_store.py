@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
+from db_backends import Databases
 from sqlalchemy import inspect, select
 
-from hybrid_agent.config import get_settings
+from hybrid_agent.config import Settings, get_settings
 from hybrid_agent.contracts import STEP_ARRAYS, EpisodeRecord, PlannerCall, Strategy, StrategyChange
 from hybrid_agent.store import (
     Base,
@@ -84,15 +85,17 @@ def test_migrations_match_the_models(store: Store) -> None:
     assert "job_events" in tables
 
 
-def test_open_store_twice_is_idempotent(tmp_path: Path) -> None:
-    settings = get_settings(data_dir=tmp_path / "d")
+def test_open_store_twice_is_idempotent(tmp_path: Path, database: Databases) -> None:
+    url = database.url_for(tmp_path / "d")
+    settings = get_settings(data_dir=tmp_path / "d", database_url=url)
     open_store(settings).close()
     again = open_store(settings)
     with again.engine.connect() as conn:
         version = conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
     again.close()
-    assert version == "0001"
-    assert (tmp_path / "d" / "hybrid_agent.db").is_file()
+    assert version == "0002"
+    # the SQLite file lives in the data directory; a PostgreSQL store puts none there
+    assert (tmp_path / "d" / "hybrid_agent.db").is_file() == (url is None)
 
 
 def test_episode_round_trip(store: Store) -> None:
@@ -220,3 +223,83 @@ def test_model_registry(store: Store, tmp_path: Path) -> None:
     assert [r.name for r in registry.find(env_id="CartPole-v1")] == ["cp-a", "cp-shipped"]
     with pytest.raises(ValueError, match="name"):
         registry.register(name="../x", path=models / "vp", source="job")
+
+
+def test_lookups_by_values_no_row_can_hold_find_nothing(store: Store) -> None:
+    # PostgreSQL text can't hold NUL and its driver refuses to send one: such a lookup must
+    # answer "nothing" (as on SQLite), not raise.
+    from hybrid_agent.store.jobs import MAX_SEQ, JobRepository
+
+    repo = EpisodeRepository(store)
+    _create(repo)
+    assert repo.find(env_id="CartPole-v1\x00") == ([], 0)
+    assert repo.find(model="\x00") == ([], 0)
+    assert repo.get("\x00" * 32) is None and repo.get("not-an-id") is None
+    registry = ModelRegistry(store)
+    assert registry.get("cp\x00") is None and registry.find(env_id="\x00") == []
+    jobs = JobRepository(store)
+    job = jobs.create(kind="train", spec={})
+    assert jobs.get("\x00") is None
+    # a seq past what the column holds (a 32-bit INTEGER on PostgreSQL): nothing after it
+    assert [e.seq for e in jobs.events(job.id)] == [1]
+    assert jobs.events(job.id, after=MAX_SEQ + 1) == [] and jobs.events(job.id, after=2**62) == []
+
+
+def test_instances_registering_one_model_at_once_all_succeed(
+    settings: Settings, tmp_path: Path
+) -> None:
+    # Several service instances start together on one database and register the same
+    # checkpoints: each must succeed (the loser of an insert race updates instead).
+    import threading
+
+    path = _checkpoint(tmp_path / "models" / "shared", "CartPole-v1")
+    stores = [open_store(settings) for _ in range(4)]
+    start, errors = threading.Barrier(len(stores)), []
+
+    def register(store: Store) -> None:
+        start.wait()
+        try:
+            ModelRegistry(store).register(name="shared", path=path, source="models_dir")
+        except Exception as e:
+            errors.append(e)
+
+    threads = [threading.Thread(target=register, args=(s,)) for s in stores]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    try:
+        assert errors == []
+        assert [r.name for r in ModelRegistry(stores[0]).find()] == ["shared"]
+    finally:
+        for s in stores:
+            s.close()
+
+
+def test_instances_starting_at_once_on_a_new_database_all_migrate_it(settings: Settings) -> None:
+    # Several service instances started together on an empty database: one creates the
+    # schema, the others wait for it and find it current.
+    import threading
+
+    start, stores, errors = threading.Barrier(4), [], []
+
+    def open_one() -> None:
+        start.wait()
+        try:
+            stores.append(open_store(settings))
+        except Exception as e:
+            errors.append(e)
+
+    threads = [threading.Thread(target=open_one) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    try:
+        assert errors == [] and len(stores) == 4
+        with stores[0].engine.connect() as conn:
+            versions = conn.exec_driver_sql("SELECT version_num FROM alembic_version").all()
+        assert versions == [("0002",)]
+    finally:
+        for s in stores:
+            s.close()

@@ -383,12 +383,16 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     """Run the job supervisor for the app's lifetime (``api.routers.LIFESPANS``).
 
     ``app.state.job_options`` (a :class:`SupervisorOptions`), when set before startup, tunes
-    it — tests use that for short heartbeat timeouts.
+    it — tests use that for short heartbeat timeouts; else ``settings.job_stale_after_s`` sets
+    when a job without a heartbeat is lost.
     """
+    settings = app.state.settings
     options: SupervisorOptions | None = getattr(app.state, "job_options", None)
+    if options is None:
+        options = SupervisorOptions(stale_after_s=settings.job_stale_after_s)
     # Off the event loop: with the Ray backend this connects to (or starts) a cluster.
     supervisor = await run_in_threadpool(
-        JobSupervisor, store=app.state.store, settings=app.state.settings, options=options
+        JobSupervisor, store=app.state.store, settings=settings, options=options
     )
     app.state.jobs = supervisor
     supervisor.start()

@@ -10,10 +10,12 @@ Open it with ``open_store(settings)``; repositories take the :class:`Store`::
 from hybrid_agent.store.artifacts import Artifacts, read_npz, write_npz
 from hybrid_agent.store.db import Store, migrate, open_store
 from hybrid_agent.store.episodes import EpisodeRepository, VideoFile
+from hybrid_agent.store.instances import InstanceRepository
 from hybrid_agent.store.models import (
     AnalysisRow,
     Base,
     EpisodeRow,
+    InstanceRow,
     JobEventRow,
     JobRow,
     ModelRow,
@@ -31,6 +33,8 @@ __all__ = [
     "Base",
     "EpisodeRepository",
     "EpisodeRow",
+    "InstanceRepository",
+    "InstanceRow",
     "JobEventRow",
     "JobRow",
     "ModelRegistry",

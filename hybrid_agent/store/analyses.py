@@ -17,7 +17,7 @@ from sqlalchemy import func, select
 
 from hybrid_agent.contracts import Analysis, EpisodeDigest, PlannerCall, Plot, Report
 from hybrid_agent.store.db import Store
-from hybrid_agent.store.models import AnalysisRow, new_id, utcnow
+from hybrid_agent.store.models import AnalysisRow, is_id, new_id, utcnow
 
 KIND = "analyses"
 META_FILE = "report.json"
@@ -81,6 +81,8 @@ class AnalysisRepository:
         return self.store.artifacts.remove_orphans(KIND, referenced, older_than_s=orphan_age_s)
 
     def get_row(self, report_id: str) -> AnalysisRow | None:
+        if not is_id(report_id):  # no such row; and PostgreSQL refuses some strings (NUL)
+            return None
         with self.store.read() as s:
             return s.get(AnalysisRow, report_id)
 

@@ -23,10 +23,13 @@ from sqlalchemy import func, select, update
 from hybrid_agent.contracts import STEP_ARRAYS, EpisodeRecord, PlannerCall, Strategy, StrategyChange
 from hybrid_agent.store.artifacts import read_npz, write_npz
 from hybrid_agent.store.db import Store
+from hybrid_agent.store.instances import InstanceRepository
 from hybrid_agent.store.models import (
     EpisodeRow,
     PlannerCallRow,
     StrategyChangeRow,
+    is_id,
+    matchable,
     new_id,
     utcnow,
 )
@@ -71,16 +74,24 @@ def planner_call_from_row(row: PlannerCallRow) -> PlannerCall:
     return PlannerCall.model_validate({k: getattr(row, k) for k in _CALL_COLUMNS})
 
 
-def _owner_gone(owner: str | None, current: str) -> bool:
-    """Whether the runner recorded in ``owner`` is known to be gone (same host only)."""
+def _owner_gone(owner: str | None, current: str, alive: set[str] | None) -> bool:
+    """Whether the runner recorded in ``owner`` is known to be gone.
+
+    ``alive``: the owners whose lease is current (None: leases unknown). Without leases only
+    this host can be judged: an earlier app in this process, or a process that has exited.
+    """
     if owner is None:
+        return True
+    if alive is not None and owner not in alive:
         return True
     host, _, rest = owner.partition(":")
     pid_text = rest.partition(":")[0]
     if host != socket.gethostname() or not pid_text.isdigit():
         return False
     if int(pid_text) == os.getpid():
-        return owner != current  # an earlier app in this same process
+        # Another app in this process: with leases it is alive (checked above) — two apps
+        # may run side by side — else presumed an earlier one.
+        return alive is None and owner != current
     try:
         os.kill(int(pid_text), 0)
     except ProcessLookupError:
@@ -174,20 +185,34 @@ class EpisodeRepository:
             raise
         return row
 
-    def recover(self, *, owner: str = OWNER, orphan_age_s: float = 3600.0) -> tuple[int, list[str]]:
-        """After a restart: fail episodes whose runner is gone, delete orphaned directories.
+    def fail_abandoned(self, *, owner: str = OWNER, lease_s: float | None = None) -> int:
+        """Fail the ``queued``/``running`` episodes whose runner is gone; returns how many.
 
-        Returns the number of episodes marked failed and the names of directories removed.
+        A runner is gone when it is this process's earlier app, a dead process on this host,
+        or — with ``lease_s`` — an instance whose lease has run out (store/instances.py): the
+        last is what finds an instance on another host, or one whose container was replaced.
+        ``owner``'s own episodes are never touched.
         """
+        alive = InstanceRepository(self.store).alive(lease_s=lease_s) if lease_s else None
         with self.store.begin() as s:
             rows = s.scalars(
                 select(EpisodeRow).where(EpisodeRow.status.in_(("queued", "running")))
             ).all()
-            gone = [r for r in rows if _owner_gone(r.owner, owner)]
+            gone = [r for r in rows if r.owner != owner and _owner_gone(r.owner, owner, alive)]
             for r in gone:
                 r.status = "failed"
                 r.error = "interrupted: the service stopped before the episode finished"
                 r.finished_at = utcnow()
+        return len(gone)
+
+    def recover(
+        self, *, owner: str = OWNER, lease_s: float | None = None, orphan_age_s: float = 3600.0
+    ) -> tuple[int, list[str]]:
+        """After a restart: :meth:`fail_abandoned`, then delete orphaned directories.
+
+        Returns the number of episodes marked failed and the names of directories removed.
+        """
+        failed = self.fail_abandoned(owner=owner, lease_s=lease_s)
 
         def referenced(episode_id: str) -> bool:
             with self.store.read() as s:
@@ -195,11 +220,13 @@ class EpisodeRepository:
             return status == "succeeded"
 
         removed = self.store.artifacts.remove_orphans(KIND, referenced, older_than_s=orphan_age_s)
-        return len(gone), removed
+        return failed, removed
 
     # ------------------------------------------------------------------ reads
 
     def get(self, episode_id: str) -> EpisodeRow | None:
+        if not is_id(episode_id):  # no such row; and PostgreSQL refuses some strings (NUL)
+            return None
         with self.store.read() as s:
             return s.get(EpisodeRow, episode_id)
 
@@ -214,6 +241,8 @@ class EpisodeRepository:
         offset: int = 0,
     ) -> tuple[list[EpisodeRow], int]:
         """Newest first; returns one page and the total number matching the filters."""
+        if not matchable(env_id, model, planner, status):
+            return [], 0
         filters = [
             col == value
             for col, value in (

@@ -27,12 +27,16 @@ from sqlalchemy.orm import Session
 from hybrid_agent.contracts import PlannerCall
 from hybrid_agent.store.db import Store
 from hybrid_agent.store.episodes import planner_call_from_row, planner_call_row
-from hybrid_agent.store.models import JobEventRow, JobRow, PlannerCallRow, utcnow
+from hybrid_agent.store.models import JobEventRow, JobRow, PlannerCallRow, is_id, utcnow
 
 ACTIVE = ("queued", "running")
 TERMINAL = ("succeeded", "failed", "cancelled")
 RECORD_TYPES = ("metric", "stage_started", "stage_transition", "stage_analysis")
 _SEQ_RETRIES = 20
+# The largest seq a job_events row can hold (a 32-bit INTEGER on PostgreSQL). A reader's
+# "after" beyond it is clamped: nothing lies beyond either way, and PostgreSQL would refuse a
+# larger parameter for the column instead of answering "nothing".
+MAX_SEQ = 2**31 - 1
 
 
 class JobRepository:
@@ -51,6 +55,8 @@ class JobRepository:
         return row
 
     def get(self, job_id: str) -> JobRow | None:
+        if not is_id(job_id):  # no such row; and PostgreSQL refuses some strings (NUL)
+            return None
         with self.store.read() as s:
             return s.get(JobRow, job_id)
 
@@ -84,7 +90,13 @@ class JobRepository:
     # ------------------------------------------------------------------ lifecycle
 
     def claim(self, job_id: str) -> int | None:
-        """``queued`` -> ``running`` with the next attempt number; None if someone else won."""
+        """``queued`` -> ``running`` with the next attempt number; None if someone else won.
+
+        One conditional ``UPDATE ... RETURNING``: of several supervisors (threads, processes,
+        service instances) claiming one job at once, exactly one gets a row back. On PostgreSQL
+        the losers' updates wait for the winner's row lock, then re-check ``status`` and match
+        nothing; on SQLite the database's write lock orders them the same way.
+        """
         now = utcnow()
         values = {
             "status": "running",
@@ -93,13 +105,23 @@ class JobRepository:
             "started_at": func.coalesce(JobRow.started_at, now),
             "worker_pid": None,
         }
-        with self.store.begin() as s:
-            if not _set(s, job_id, None, ("queued",), values):
-                return None
-            attempt = s.scalar(select(JobRow.attempt).where(JobRow.id == job_id))
-            assert attempt is not None
-            _append(s, job_id, "status", {"status": "running", "attempt": attempt})
-        return attempt
+        query = (
+            update(JobRow)
+            .where(JobRow.id == job_id, JobRow.status == "queued")
+            .values(**values)
+            .returning(JobRow.attempt)
+        )
+        for _ in range(_SEQ_RETRIES):
+            try:
+                with self.store.begin() as s:
+                    attempt = s.scalar(query)
+                    if attempt is None:
+                        return None
+                    _append(s, job_id, "status", {"status": "running", "attempt": attempt})
+                    return int(attempt)
+            except IntegrityError:  # (see _append) rolled back whole: nothing was claimed
+                continue
+        raise RuntimeError(f"job {job_id}: could not append an event after {_SEQ_RETRIES} tries")
 
     def _update(
         self,
@@ -120,7 +142,7 @@ class JobRepository:
                     if event is not None:
                         _append(s, job_id, *event)
                     return True
-            except IntegrityError:  # another writer took the seq (not on SQLite: see _append)
+            except IntegrityError:  # another writer took the seq (see _append)
                 continue
         raise RuntimeError(f"job {job_id}: could not append an event after {_SEQ_RETRIES} tries")
 
@@ -197,6 +219,7 @@ class JobRepository:
         types: Iterable[str] | None = None,
         limit: int | None = None,
     ) -> list[JobEventRow]:
+        after = min(after, MAX_SEQ)
         query = select(JobEventRow).where(JobEventRow.job_id == job_id, JobEventRow.seq > after)
         if types is not None:
             query = query.where(JobEventRow.type.in_(list(types)))
@@ -244,6 +267,7 @@ class JobRepository:
 
     def add_planner_call(self, job_id: str, call: PlannerCall) -> None:
         with self.store.begin() as s:
+            _lock_job(s, job_id)  # writers of one job take turns for the next seq (see _append)
             last = s.scalar(
                 select(func.max(PlannerCallRow.seq)).where(PlannerCallRow.job_id == job_id)
             )
@@ -283,13 +307,23 @@ def _set(
     return bool(s.execute(query.values(**values)).rowcount)  # type: ignore[attr-defined]
 
 
+def _lock_job(s: Session, job_id: str) -> None:
+    """Lock the job's row until ``s`` commits (PostgreSQL; SQLite has no row locks)."""
+    s.execute(select(JobRow.id).where(JobRow.id == job_id).with_for_update(key_share=True))
+
+
 def _append(s: Session, job_id: str, type: str, data: dict[str, Any]) -> int:
     """Append an event with the next ``seq`` inside ``s``'s transaction.
 
-    Two writers may read the same max: the unique (job_id, seq) constraint turns the loser's
-    commit into an IntegrityError, and callers retry. (On SQLite a transaction that has already
-    updated the job holds the database's write lock, so its read is current.)
+    On PostgreSQL the job's row is locked first (``SELECT ... FOR NO KEY UPDATE``), so
+    appenders of one job take turns and each reads the newest ``seq``: seqs are handed out in
+    commit order, which an event stream resuming after ``Last-Event-ID`` relies on. SQLite has
+    no row locks (SQLAlchemy leaves the clause out); there a transaction that has already
+    updated the job holds the database's write lock, so its read is current. Should two writers
+    still pick one seq, the unique (job_id, seq) constraint turns the loser's flush into an
+    IntegrityError and callers retry.
     """
+    _lock_job(s, job_id)
     last = s.scalar(select(func.max(JobEventRow.seq)).where(JobEventRow.job_id == job_id))
     seq = (last or 0) + 1
     s.add(JobEventRow(job_id=job_id, seq=seq, type=type, data=data))

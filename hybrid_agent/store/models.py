@@ -46,6 +46,16 @@ def is_id(value: str) -> bool:
     return _ID.fullmatch(value) is not None
 
 
+def matchable(*values: str | None) -> bool:
+    """Whether a row could hold each of ``values`` (None: no filter).
+
+    PostgreSQL text can't hold NUL, and its driver refuses a query that sends one, so a lookup
+    by such a value answers "nothing" here instead (on SQLite too, whose stored names are
+    validated the same way).
+    """
+    return not any(v is not None and "\x00" in v for v in values)
+
+
 class UTCDateTime(TypeDecorator[datetime]):
     """Timezone-aware UTC datetimes on every backend (SQLite drops the zone on its own)."""
 
@@ -265,3 +275,15 @@ class JobEventRow(Base):
     job: Mapped[JobRow] = relationship(back_populates="events")
 
     __table_args__ = (UniqueConstraint("job_id", "seq", name="uq_job_events_job_id_seq"),)
+
+
+class InstanceRow(Base):
+    """A running service instance and its lease (``heartbeat_at``; see store/instances.py)."""
+
+    __tablename__ = "instances"
+
+    owner: Mapped[str] = mapped_column(String(128), primary_key=True, doc="host:pid:instance")
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    heartbeat_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    __table_args__ = (Index("ix_instances_heartbeat_at", "heartbeat_at"),)

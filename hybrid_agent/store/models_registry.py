@@ -14,10 +14,11 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 
 from hybrid_agent.contracts.checkpoint import META_FILE
 from hybrid_agent.store.db import Store
-from hybrid_agent.store.models import ModelRow, utcnow
+from hybrid_agent.store.models import ModelRow, matchable, utcnow
 
 MODEL_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,128}$")
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "assets" / "models"
@@ -83,6 +84,16 @@ class ModelRegistry:
             "meta": meta,
             "metrics": metrics if metrics is not None else dict(meta.get("metrics") or {}),
         }
+        try:
+            return self._upsert(name, values, lineage)
+        except IntegrityError:
+            # Instances starting at once on one database register the same models: the loser
+            # of the insert race hits the unique name, and its second try updates the row.
+            return self._upsert(name, values, lineage)
+
+    def _upsert(
+        self, name: str, values: dict[str, Any], lineage: dict[str, Any] | None
+    ) -> ModelRow:
         with self.store.begin() as s:
             row = s.scalar(select(ModelRow).where(ModelRow.name == name))
             if row is None:
@@ -147,10 +158,14 @@ class ModelRegistry:
         return None
 
     def get(self, name: str) -> ModelRow | None:
+        if not matchable(name):
+            return None
         with self.store.read() as s:
             return s.scalar(select(ModelRow).where(ModelRow.name == name))
 
     def find(self, *, env_id: str | None = None) -> list[ModelRow]:
+        if not matchable(env_id):
+            return []
         query = select(ModelRow).order_by(ModelRow.name)
         if env_id is not None:
             query = query.where(ModelRow.env_id == env_id)
