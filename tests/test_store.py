@@ -303,3 +303,12 @@ def test_instances_starting_at_once_on_a_new_database_all_migrate_it(settings: S
     finally:
         for s in stores:
             s.close()
+
+
+def test_the_database_password_is_scrubbed_like_the_other_secrets() -> None:
+    from hybrid_agent.config import redact
+
+    settings = get_settings(database_url="postgresql://hybrid:pw-0123456789@db:5432/agent")
+    assert "pw-0123456789" in settings.secrets()
+    text = "connection to db failed for hybrid:pw-0123456789"
+    assert "pw-0123456789" not in redact(text, settings.secrets())
