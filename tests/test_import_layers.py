@@ -77,11 +77,13 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "hybrid_agent.store.artifacts",
         "hybrid_agent.store.db",
         "hybrid_agent.store.episodes",
+        "hybrid_agent.store.instances",
         "hybrid_agent.store.jobs",
         "hybrid_agent.store.migrations",
         "hybrid_agent.store.migrations.env",
         "hybrid_agent.store.migrations.versions",
         "hybrid_agent.store.migrations.versions.0001_initial",
+        "hybrid_agent.store.migrations.versions.0002_instances",
         "hybrid_agent.store.models",
         "hybrid_agent.store.models_registry",
         "hybrid_agent.video",  # GIF encoding; asks envs only for the env family

@@ -20,7 +20,8 @@ from openai_stub import (  # noqa: F401  (openai_stub_fixture registers the `ope
 from pydantic import ValidationError
 
 from hybrid_agent.config import PlannerSettings, get_settings
-from hybrid_agent.planner import LLMPlanner, Planned, PlanningContext, RulesPlanner, Strategy
+from hybrid_agent.contracts import Planned, PlanningContext, Strategy
+from hybrid_agent.planner import LLMPlanner, RulesPlanner
 from hybrid_agent.planner.factory import make_planner
 from hybrid_agent.planner.wire import to_wire
 
