@@ -85,7 +85,7 @@ def _start(name: str, data_dir: Path, url: str, logs: Path) -> Instance:
         "PYTHONPATH": str(REPO),
     }
     log = logs / f"{name}.log"
-    command = [sys.executable, "-m", "hybrid_agent.cli", "serve", "--port", str(port)]
+    command = [sys.executable, "-m", "api.cli", "serve", "--port", str(port)]
     with log.open("wb") as out:
         process = subprocess.Popen(
             [*command, "--log-level", "warning"],
