@@ -2,7 +2,8 @@
 its own forward gives, acts that arrive together share one forward, and a full queue is a 429.
 
 The batcher is held (`ActBatcher.hold`) while requests queue, so what is batched with what is
-decided by the test, never by timing."""
+decided by the test, never by timing. Sessions live in memory, so this module runs on one database
+backend only (it is not a ``test_api_*`` module, conftest.py)."""
 
 from __future__ import annotations
 
