@@ -11,8 +11,8 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from hybrid_agent.contracts import Name, PlannerCall, PlannerOptions, Strategy
-from hybrid_agent.store.models import EpisodeRow, ModelRow
 from hybrid_agent.store.models_registry import MODEL_NAME
+from hybrid_agent.store.rows import EpisodeRow, ModelRow
 
 MODEL_PATTERN = MODEL_NAME.pattern
 

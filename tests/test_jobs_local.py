@@ -16,7 +16,7 @@ from db_backends import Databases
 from hybrid_agent.config import Settings, get_settings
 from hybrid_agent.store import JobRow, ModelRegistry, Store, open_store
 from hybrid_agent.store.jobs import JobRepository
-from hybrid_agent.store.models import utcnow
+from hybrid_agent.store.rows import utcnow
 from hybrid_agent.training.curriculum import RUNNER_STATE_FILE, RunnerState
 from hybrid_agent.training.spec import JobSpec
 from hybrid_agent.training.supervisor import JobSupervisor, SupervisorOptions

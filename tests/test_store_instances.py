@@ -7,7 +7,7 @@ from datetime import timedelta
 
 from hybrid_agent.store import EpisodeRepository, EpisodeRow, InstanceRepository, Store
 from hybrid_agent.store.episodes import new_owner
-from hybrid_agent.store.models import utcnow
+from hybrid_agent.store.rows import utcnow
 
 LEASE_S = 30.0
 

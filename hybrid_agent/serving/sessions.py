@@ -29,7 +29,7 @@ from hybrid_agent.executor.executor import ActResult
 from hybrid_agent.planning import Measure, PlannedStep, PlanningLoop
 from hybrid_agent.serving.agents import close_agent, served_agent
 from hybrid_agent.serving.executors import ResolvedModel
-from hybrid_agent.store.models import new_id
+from hybrid_agent.store.rows import new_id
 
 MAX_HISTORY = 64  # strategy changes and planner calls a session keeps (it stores none)
 

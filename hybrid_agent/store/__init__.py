@@ -11,7 +11,8 @@ from hybrid_agent.store.artifacts import Artifacts, read_npz, write_npz
 from hybrid_agent.store.db import Store, migrate, open_store
 from hybrid_agent.store.episodes import EpisodeRepository, VideoFile
 from hybrid_agent.store.instances import InstanceRepository
-from hybrid_agent.store.models import (
+from hybrid_agent.store.models_registry import ModelRegistry
+from hybrid_agent.store.rows import (
     AnalysisRow,
     Base,
     EpisodeRow,
@@ -25,7 +26,6 @@ from hybrid_agent.store.models import (
     new_id,
     utcnow,
 )
-from hybrid_agent.store.models_registry import ModelRegistry
 
 __all__ = [
     "AnalysisRow",

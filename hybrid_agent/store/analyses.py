@@ -17,7 +17,7 @@ from sqlalchemy import func, select
 
 from hybrid_agent.contracts import Analysis, EpisodeDigest, PlannerCall, Plot, Report
 from hybrid_agent.store.db import Store
-from hybrid_agent.store.models import AnalysisRow, is_id, new_id, utcnow
+from hybrid_agent.store.rows import AnalysisRow, is_id, new_id, utcnow
 
 KIND = "analyses"
 META_FILE = "report.json"

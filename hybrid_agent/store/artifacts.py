@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybrid_agent.store.models import is_id
+from hybrid_agent.store.rows import is_id
 
 STAGING_PREFIX = ".staging-"
 

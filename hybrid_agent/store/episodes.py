@@ -24,7 +24,7 @@ from hybrid_agent.contracts import STEP_ARRAYS, EpisodeRecord, PlannerCall, Stra
 from hybrid_agent.store.artifacts import read_npz, write_npz
 from hybrid_agent.store.db import Store
 from hybrid_agent.store.instances import InstanceRepository
-from hybrid_agent.store.models import (
+from hybrid_agent.store.rows import (
     EpisodeRow,
     PlannerCallRow,
     StrategyChangeRow,

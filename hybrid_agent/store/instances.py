@@ -17,7 +17,7 @@ from sqlalchemy import delete, select, update
 from sqlalchemy.exc import IntegrityError
 
 from hybrid_agent.store.db import Store
-from hybrid_agent.store.models import InstanceRow, utcnow
+from hybrid_agent.store.rows import InstanceRow, utcnow
 
 
 class InstanceRepository:

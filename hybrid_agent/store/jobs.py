@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session
 from hybrid_agent.contracts import PlannerCall
 from hybrid_agent.store.db import Store
 from hybrid_agent.store.episodes import planner_call_from_row, planner_call_row
-from hybrid_agent.store.models import JobEventRow, JobRow, PlannerCallRow, is_id, utcnow
+from hybrid_agent.store.rows import JobEventRow, JobRow, PlannerCallRow, is_id, utcnow
 
 ACTIVE = ("queued", "running")
 TERMINAL = ("succeeded", "failed", "cancelled")

@@ -18,7 +18,7 @@ from sqlalchemy.exc import IntegrityError
 
 from hybrid_agent.contracts.checkpoint import META_FILE
 from hybrid_agent.store.db import Store
-from hybrid_agent.store.models import ModelRow, matchable, utcnow
+from hybrid_agent.store.rows import ModelRow, matchable, utcnow
 
 MODEL_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,128}$")
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parent.parent / "assets" / "models"

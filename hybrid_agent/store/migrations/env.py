@@ -10,7 +10,7 @@ from alembic import context
 from sqlalchemy import create_engine
 from sqlalchemy.engine import Connection
 
-from hybrid_agent.store.models import Base
+from hybrid_agent.store.rows import Base
 
 config = context.config
 
