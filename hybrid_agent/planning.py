@@ -22,7 +22,10 @@ A strategy is requested every ``cadence.every_n`` steps and on events (``episode
   holds. If no answer has arrived ``deadline_s`` after the request, the fallback (rules)
   planner answers instead, recorded with source ``fallback:deadline``; the late answer is
   dropped (its call is still recorded, with ``effective_step`` None). At most one request is
-  in flight.
+  in flight, across episodes too: a request that falls due while an earlier one (abandoned at
+  its deadline, or by the end of its episode) is still running is held until that one is done,
+  so a client that restarts episodes fast cannot pile up calls. Meanwhile the fallback answers
+  it at once (source ``fallback:held``), once per held request.
 - ``mode="sync"``: the loop waits for each answer, which takes effect at the step it was asked
   for. With the LLM planner's reply cache this makes an episode replayable action for action.
   No deadline here (it would make replays timing-dependent); the LLM planner's own timeout,
@@ -108,6 +111,7 @@ class PlanningLoop:
     _obs: Any
     _sent: Mapping[str, float]  # the caller's features, last sent
     _features: Mapping[str, float] | None  # of the current observation, once measured
+    _held: bool  # a due request waits for the one in flight; the fallback answered it
 
     def __init__(
         self,
@@ -138,6 +142,8 @@ class PlanningLoop:
         self._known = frozenset(self.feature_names or ())
         self._ranges = describer.feature_ranges if describer is not None else {}
         self._pool: ThreadPoolExecutor | None = None
+        # The last request sent, kept past its episode: none is sent before it is done.
+        self._inflight: Future[Planned[Strategy]] | None = None
         self._abandoned: list[Future[Planned[Strategy]]] = []
         self._pending: _Pending | None = None
         self._reset(0)
@@ -281,6 +287,7 @@ class PlanningLoop:
         self._obs = None
         self._sent = {}
         self._features = None
+        self._held = False
 
     def _see(self, obs: Any, features: Mapping[str, float] | None) -> None:
         self._obs = obs
@@ -328,15 +335,31 @@ class PlanningLoop:
 
     def _request(self, step: int) -> None:
         assert self.planner is not None and self._event is not None
+        if self._inflight is not None and not self._inflight.done():
+            self._hold(step)
+            return
         ctx = self._context(self._event, step)
         self._event = None
         self._last_request = step
+        self._held = False
         if self.cadence.mode == "sync":
             self._take(step, self._ask(self.planner, ctx), ctx)
             return
-        if self._pool is None:  # one worker: answers stay in order, one request in flight
+        if self._pool is None:  # one worker: answers stay in order
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planner")
-        self._pending = _Pending(self._pool.submit(self._ask, self.planner, ctx), ctx, monotonic())
+        self._inflight = self._pool.submit(self._ask, self.planner, ctx)
+        self._pending = _Pending(self._inflight, ctx, monotonic())
+
+    def _hold(self, step: int) -> None:
+        """The request due at ``step`` waits (its event stays set, so it goes out at the first
+        step after the running call is done); the fallback answers it now, once."""
+        assert self.planner is not None and self._event is not None
+        if self._held:
+            return
+        self._held = True
+        ctx = self._context(self._event, step)
+        reason = f"held: an earlier request to {self.planner.name} is still running"
+        self._take(step, self._fallback_answer(ctx, None, reason), ctx)
 
     def _collect(self, step: int) -> None:
         assert self._pending is not None and self.planner is not None

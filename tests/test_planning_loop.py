@@ -1,14 +1,18 @@
 """``PlanningLoop`` driven step by step, as sessions and the training strategist drive it:
-events from lives, features measured when needed, bounded history, no planner."""
+events from lives, features measured when needed, bounded history, no planner, at most one
+call in flight."""
 
 from __future__ import annotations
 
+import threading
+import time
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
+from hybrid_agent import planning as planning_module
 from hybrid_agent.contracts import (
     Cadence,
     Condition,
@@ -195,3 +199,94 @@ def test_joining_an_episode_late_counts_from_its_step() -> None:
         loop.before_step()
         loop.after_step(0, 1.0, {}, obs=OBS)
     assert [(c.event, c.step) for c in planner.asked] == [("episode_start", 7), ("periodic", 17)]
+
+
+class Blocking(Answers):
+    """Answers only once ``gate`` is set; counts the calls started and the most in flight."""
+
+    def __init__(self, strategy: Strategy) -> None:
+        super().__init__(strategy)
+        self.gate = threading.Event()
+        self.lock = threading.Lock()
+        self.started = 0
+        self.running = 0
+        self.most_running = 0
+
+    def strategy(self, ctx: PlanningContext) -> Planned[Strategy]:
+        with self.lock:
+            self.started += 1
+            self.running += 1
+            self.most_running = max(self.most_running, self.running)
+        try:
+            assert self.gate.wait(timeout=60), "the test never released the planner"
+            return super().strategy(ctx)
+        finally:
+            with self.lock:
+                self.running -= 1
+
+
+def async_loop(planner: Any, *, deadline_s: float = 600.0, keep: int | None = None) -> PlanningLoop:
+    return PlanningLoop(
+        planner=planner,
+        env_id="CartPole-v1",
+        action_names=ACTIONS,
+        skills=["default"],
+        describer=describer_for("CartPole-v1"),
+        cadence=Cadence(every_n=5, mode="async", deadline_s=deadline_s),
+        keep=keep,
+    )
+
+
+def step_until(loop: PlanningLoop, done: Any) -> None:
+    """Step ``loop`` until ``done()`` (the planner's thread gets there on its own time)."""
+    for _ in range(100_000):
+        if done():
+            return
+        loop.before_step()
+        loop.after_step(0, 1.0, {}, obs=OBS)
+        time.sleep(0.001)
+    raise AssertionError("never got there")
+
+
+def test_restarting_episodes_never_puts_a_second_call_in_flight() -> None:
+    planner = Blocking(Strategy(allowed_actions=["RIGHT"], horizon=1000))
+    loop = async_loop(planner, keep=4)
+    try:
+        for _ in range(10):  # a session acting with episode_start=true, again and again
+            loop.begin(obs=OBS)
+            planned = loop.before_step()
+            assert len(loop._abandoned) <= 1
+        assert planner.started == 1 and planner.most_running == 1
+        # the held request was answered by the fallback at once, the first step of the episode
+        assert planned.source == "fallback:held"
+        assert planned.strategy is not None and planned.strategy != planner.answer
+        planner.gate.set()  # the first call ends; the held request goes out, fresh
+        step_until(loop, lambda: planner.started == 2)
+        assert planner.most_running == 1
+        assert planner.asked[1].event == "episode_start"
+        step_until(loop, lambda: loop.current == planner.answer)
+    finally:
+        planner.gate.set()
+        loop.finish()
+
+
+def test_past_its_deadline_a_call_still_holds_the_next_request(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    clock = [0.0]
+    monkeypatch.setattr(planning_module, "monotonic", lambda: clock[0])
+    planner = Blocking(Strategy(allowed_actions=["RIGHT"], horizon=1000))
+    loop = async_loop(planner, deadline_s=1.0, keep=4)
+    try:
+        loop.begin(obs=OBS)
+        for step in range(200):  # every step is 1 s: each request is past its deadline at once
+            clock[0] = float(step)
+            loop.before_step()
+            loop.after_step(0, 1.0, {}, obs=OBS)
+            assert len(loop._abandoned) <= 1
+        assert planner.started == 1 and planner.most_running == 1
+        sources = {s.source for s in loop.strategies}
+        assert sources <= {"fallback:deadline", "fallback:held", "expired"}
+    finally:
+        planner.gate.set()
+        loop.finish()
