@@ -388,6 +388,8 @@ def test_job_queue_is_capped_and_record_and_planner_calls_are_paged(tmp_path: Pa
                 capability="strategy", backend="rules", latency_ms=1.0, requested_at_step=step
             ),
         )
+    folded = {"stored": 7, "folded": 5, "by": {"rules:ok": 5}}  # as a StoreSink counts them
+    assert repo.set_progress(running.id, 1, {"step": 7, "planner_calls": folded})
     repo.create(kind="train", spec=spec)  # waits for the slot
     store.close()
 
@@ -421,6 +423,6 @@ def test_job_queue_is_capped_and_record_and_planner_calls_are_paged(tmp_path: Pa
             page = c.get(
                 f"/v1/jobs/{running.id}/planner-calls", params={"limit": 3, "offset": offset}
             ).json()
-            assert page["total"] == 7 and len(page["items"]) <= 3
+            assert page["total"] == 7 and len(page["items"]) <= 3 and page["folded"] == 5
             calls += [call["requested_at_step"] for call in page["items"]]
         assert calls == list(range(7))

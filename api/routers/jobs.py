@@ -102,6 +102,11 @@ class PlannerCallList(BaseModel):
     total: int
     limit: int
     offset: int
+    folded: int = Field(
+        0,
+        description="Calls past the job's budget of stored calls: counted, not listed "
+        "(by backend and outcome in the job's `progress.planner_calls`).",
+    )
 
 
 def _public(repo: JobRepository, row: JobRow) -> JobPublic:
@@ -270,9 +275,10 @@ def list_job_planner_calls(
 ) -> PlannerCallList:
     """The job's planner calls in order, in pages."""
     repo = JobRepository(store)
-    _job(repo, job_id)
+    row = _job(repo, job_id)
     items, total = repo.planner_calls_page(job_id, limit=limit, offset=offset)
-    return PlannerCallList(items=items, total=total, limit=limit, offset=offset)
+    folded = int((row.progress or {}).get("planner_calls", {}).get("folded", 0))
+    return PlannerCallList(items=items, total=total, limit=limit, offset=offset, folded=folded)
 
 
 def _sse(row: JobEventRow) -> str:

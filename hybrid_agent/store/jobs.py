@@ -275,13 +275,19 @@ class JobRepository:
             row.job_id = job_id
             s.add(row)
 
+    def count_planner_calls(self, job_id: str) -> int:
+        """How many planner calls of the job are stored."""
+        where = PlannerCallRow.job_id == job_id
+        with self.store.read() as s:
+            return int(s.scalar(select(func.count()).select_from(PlannerCallRow).where(where)) or 0)
+
     def planner_calls_page(
         self, job_id: str, *, limit: int, offset: int
     ) -> tuple[list[PlannerCall], int]:
         """``limit`` planner calls from ``offset`` in order, and how many there are."""
         where = PlannerCallRow.job_id == job_id
+        total = self.count_planner_calls(job_id)
         with self.store.read() as s:
-            total = s.scalar(select(func.count()).select_from(PlannerCallRow).where(where))
             rows = s.scalars(
                 select(PlannerCallRow)
                 .where(where)
@@ -289,7 +295,7 @@ class JobRepository:
                 .limit(limit)
                 .offset(offset)
             ).all()
-        return [planner_call_from_row(r) for r in rows], int(total or 0)
+        return [planner_call_from_row(r) for r in rows], total
 
     def planner_calls(self, job_id: str) -> list[PlannerCall]:
         query = select(PlannerCallRow).where(PlannerCallRow.job_id == job_id)

@@ -5,6 +5,16 @@ curriculum runner. A background thread beats the job's heartbeat (so the supervi
 live worker from a dead one even while a long evaluation blocks the training loop) and picks up
 a cancel request; ``SIGTERM`` (service shutdown) asks for an interrupt. Either way the runner
 stops at its next progress report and writes a checkpoint.
+
+Planner calls are bounded per job: the first :data:`CALL_ROWS` calls of a job (all its
+attempts together) are stored one by one, each as a ``planner_calls`` row and a
+``planner_call`` event. Past that budget a call is only counted, per ``backend:outcome``
+(a strategy with ``every_n=1`` would otherwise write a row and an event on every one of up
+to 50M steps). The counts ride on the progress the sink writes anyway (the job row's
+``progress["planner_calls"]`` and each ``progress`` event): ``{"stored": n, "folded": m,
+"by": {"llm:ok": ...}}``, so ``stored + folded`` is every call the job made up to its
+latest progress report. A job thus writes at most ``CALL_ROWS`` rows and ``planner_call``
+events, whatever its length.
 """
 
 from __future__ import annotations
@@ -13,6 +23,7 @@ import os
 import socket
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +34,7 @@ from hybrid_agent.training.curriculum import StopReason
 HEARTBEAT_S = 2.0
 PROGRESS_EVERY_S = 2.0
 HOST = socket.gethostname()
+CALL_ROWS = 1000  # planner calls stored one by one per job; the rest are counted
 
 
 class StoreSink:
@@ -47,6 +59,11 @@ class StoreSink:
         self._stop: StopReason | None = None
         self._last_progress = float("-inf")
         self._latest: dict[str, Any] = {}
+        # Earlier attempts' calls count against the job's budget and into its counts.
+        self._stored = repo.count_planner_calls(job_id)
+        row = repo.get(job_id)
+        earlier = (row.progress or {}).get("planner_calls", {}) if row is not None else {}
+        self._folded: Counter[str] = Counter(earlier.get("by", {}))
         self._closed = threading.Event()
         self._beat = threading.Thread(
             target=self._heartbeat, args=(heartbeat_s,), name="job-heartbeat", daemon=True
@@ -82,6 +99,12 @@ class StoreSink:
             return
         self._latest = {**self._latest, **updates}
         data = {**self._latest, "checkpoint_step": self.checkpoint_step, "worker": self.worker}
+        if self._folded:
+            data["planner_calls"] = {
+                "stored": self._stored,
+                "folded": sum(self._folded.values()),
+                "by": dict(self._folded),
+            }
         if self.repo.set_progress(self.job_id, self.attempt, data):
             self.event("progress", int(data["step"]), data)
 
@@ -90,7 +113,12 @@ class StoreSink:
         self._stop = self._stop or "interrupt"
 
     def planner_call(self, call: PlannerCall) -> None:
-        """Record a planner call the job made (at the latest step this sink has seen)."""
+        """Record a planner call the job made (at the latest step this sink has seen), or
+        count it once the job's budget of stored calls is spent (see the module's doc)."""
+        if self._stored >= CALL_ROWS:
+            self._folded[f"{call.backend}:{call.outcome}"] += 1
+            return
+        self._stored += 1
         if call.requested_at_step is None:
             call = call.model_copy(update={"requested_at_step": self.step})
         self.repo.add_planner_call(self.job_id, call)
