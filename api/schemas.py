@@ -71,6 +71,9 @@ class ModelPublic(BaseModel):
 
 class ModelList(BaseModel):
     items: list[ModelPublic]
+    total: int
+    limit: int
+    offset: int
 
 
 # --------------------------------------------------------------------------- episodes
@@ -210,10 +213,16 @@ class StrategyChangePublic(BaseModel):
 
 class StrategyTimeline(BaseModel):
     items: list[StrategyChangePublic]
+    total: int
+    limit: int
+    offset: int
 
 
 class PlannerCallList(BaseModel):
     items: list[PlannerCall]
+    total: int
+    limit: int
+    offset: int
 
 
 # --------------------------------------------------------------------------- sessions

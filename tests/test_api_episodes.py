@@ -81,6 +81,32 @@ def test_cartpole_run_and_fetch(server: LiveServer) -> None:
     assert c.get(f"/v1/episodes/{e['id']}/video").status_code == 404
 
 
+def test_an_episodes_strategies_and_planner_calls_are_paged(server: LiveServer) -> None:
+    c = server.client
+    e = run_episode(
+        c,
+        env_id="CartPole-v1",
+        model="cp-random",
+        seed=5,
+        max_steps=40,
+        planner={"kind": "rules", "mode": "sync", "every_n": 1},  # a call on every step
+    )
+    for link in (e["links"]["strategies"], e["links"]["planner_calls"]):
+        whole = c.get(link).json()
+        assert whole["limit"] == 1000 and whole["offset"] == 0  # the default page holds them all
+        assert whole["total"] == len(whole["items"]) >= 5
+        items: list[dict[str, Any]] = []
+        for offset in range(0, whole["total"] + 3, 3):
+            page = c.get(link, params={"limit": 3, "offset": offset}).json()
+            assert page["total"] == whole["total"] and len(page["items"]) <= 3
+            assert (page["limit"], page["offset"]) == (3, offset)
+            items += page["items"]
+        assert items == whole["items"], link
+        for bad in ({"limit": 0}, {"limit": 10_001}, {"offset": -1}, {"offset": 2**62 + 1}):
+            r = c.get(link, params=bad)
+            assert r.status_code == 422 and r.headers["content-type"] == PROBLEM, bad
+
+
 def test_videopinball_run_fetch_video_and_strategy_in_actions(server: LiveServer) -> None:
     c = server.client
     e = run_episode(c, env_id="ALE/VideoPinball-v5", seed=0, max_steps=120, record_video=True)

@@ -218,6 +218,31 @@ def test_models_registry_lists_models_dir_checkpoints(tmp_path: Path) -> None:
         assert filtered["items"] == []
 
 
+def test_models_are_listed_in_pages(tmp_path: Path) -> None:
+    from server_fixture import write_random_checkpoint
+
+    settings = server_settings_for(tmp_path)
+    for i in range(3):
+        write_random_checkpoint(settings.models_dir / f"cp-{i}", "CartPole-v1", seed=i)
+    with run_server(settings) as live:
+        c = live.client
+        whole = c.get("/v1/models").json()
+        assert (whole["limit"], whole["offset"]) == (50, 0)
+        names = [m["name"] for m in whole["items"]]
+        assert whole["total"] == len(names) >= 5 and names == sorted(names)  # + the shipped
+        paged: list[str] = []
+        for offset in range(0, len(names), 2):
+            page = c.get("/v1/models", params={"limit": 2, "offset": offset}).json()
+            assert page["total"] == len(names) and len(page["items"]) <= 2
+            paged += [m["name"] for m in page["items"]]
+        assert paged == names
+        one = c.get("/v1/models", params={"env_id": "CartPole-v1", "limit": 1}).json()
+        assert one["total"] == 4 and [m["env_id"] for m in one["items"]] == ["CartPole-v1"]
+        for bad in ({"limit": 0}, {"limit": 501}, {"offset": -1}, {"offset": 2**62 + 1}):
+            r = c.get("/v1/models", params=bad)
+            assert r.status_code == 422 and r.headers["content-type"] == PROBLEM, bad
+
+
 def test_shipped_cartpole_executor_serves_the_first_request(live_server: LiveServer) -> None:
     """On a fresh data directory the shipped cartpole-dqn is registered and used by default."""
     c = live_server.client

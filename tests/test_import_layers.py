@@ -134,6 +134,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "api.errors",
         "api.metrics",
         "api.middleware",
+        "api.params",
         "api.routers",
         "api.routers.analyses",
         "api.routers.episodes",

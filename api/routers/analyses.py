@@ -19,7 +19,7 @@ from pydantic import BaseModel, Field
 
 from api.deps import SettingsDep, StoreDep
 from api.errors import ProblemError, field_error, not_found, problem_responses
-from api.validation import MAX_INDEX
+from api.params import LIST_DEFAULT, ListLimit, Offset
 from hybrid_agent.analysis.render_html import CSP, render_html
 from hybrid_agent.analysis.render_markdown import render_markdown
 from hybrid_agent.analysis.service import (
@@ -136,8 +136,8 @@ def create_analysis(body: AnalysisCreate, store: StoreDep, settings: SettingsDep
 @router.get("", name="list_analyses", response_model=AnalysisList, responses=problem_responses(422))
 def list_analyses(
     store: StoreDep,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
+    limit: ListLimit = LIST_DEFAULT,
+    offset: Offset = 0,
 ) -> AnalysisList:
     """Reports, newest first."""
     rows, total = AnalysisRepository(store).find(limit=limit, offset=offset)

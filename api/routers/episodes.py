@@ -11,6 +11,7 @@ from fastapi.responses import FileResponse
 
 from api.deps import EpisodesDep, ExecutorsDep, RunnerDep
 from api.errors import ProblemError, not_found, problem_responses, unprocessable
+from api.params import LIST_DEFAULT, PAGE_DEFAULT, ListLimit, Offset, PageLimit
 from api.schemas import (
     EpisodeCreate,
     EpisodeList,
@@ -113,8 +114,8 @@ def list_episodes(
     model: str | None = None,
     planner: PlannerKind | Literal["none"] | None = None,
     status: EpisodeStatus | None = None,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
+    limit: ListLimit = LIST_DEFAULT,
+    offset: Offset = 0,
 ) -> EpisodeList:
     """Newest first, filtered by env, model, planner and status."""
     rows, total = episodes.find(
@@ -181,10 +182,16 @@ def get_episode_steps(
     response_model=StrategyTimeline,
     responses=problem_responses(404),
 )
-def get_episode_strategies(episode_id: str, episodes: EpisodesDep) -> StrategyTimeline:
+def get_episode_strategies(
+    episode_id: str, episodes: EpisodesDep, limit: PageLimit = PAGE_DEFAULT, offset: Offset = 0
+) -> StrategyTimeline:
     """The strategy timeline: each strategy with the step it took effect and where it came from."""
     _row(episodes, episode_id)
+    changes, total = episodes.strategies_page(episode_id, limit=limit, offset=offset)
     return StrategyTimeline(
+        total=total,
+        limit=limit,
+        offset=offset,
         items=[
             StrategyChangePublic(
                 step=c.step,
@@ -193,8 +200,8 @@ def get_episode_strategies(episode_id: str, episodes: EpisodesDep) -> StrategyTi
                 latency_ms=c.latency_ms,
                 strategy=c.strategy,
             )
-            for c in episodes.strategies(episode_id)
-        ]
+            for c in changes
+        ],
     )
 
 
@@ -204,10 +211,14 @@ def get_episode_strategies(episode_id: str, episodes: EpisodesDep) -> StrategyTi
     response_model=PlannerCallList,
     responses=problem_responses(404),
 )
-def get_episode_planner_calls(episode_id: str, episodes: EpisodesDep) -> PlannerCallList:
-    """Every planner call: backend, model, hashes, latency, tokens, cache hit, fallback."""
+def get_episode_planner_calls(
+    episode_id: str, episodes: EpisodesDep, limit: PageLimit = PAGE_DEFAULT, offset: Offset = 0
+) -> PlannerCallList:
+    """The planner calls in order: backend, model, hashes, latency, tokens, cache hit,
+    fallback."""
     _row(episodes, episode_id)
-    return PlannerCallList(items=episodes.planner_calls(episode_id))
+    items, total = episodes.planner_calls_page(episode_id, limit=limit, offset=offset)
+    return PlannerCallList(items=items, total=total, limit=limit, offset=offset)
 
 
 @router.get(

@@ -23,9 +23,10 @@ from starlette.types import Receive, Scope, Send
 
 from api.deps import SettingsDep, StoreDep
 from api.errors import ProblemError, field_error, not_found, problem_responses, unprocessable
+from api.params import LIST_DEFAULT, PAGE_DEFAULT, ListLimit, Offset, PageLimit
+from api.schemas import PlannerCallList
 from api.validation import MAX_INDEX
 from hybrid_agent.config import Settings
-from hybrid_agent.contracts import PlannerCall
 from hybrid_agent.store import JobEventRow, JobRow, ModelRegistry
 from hybrid_agent.store.jobs import TERMINAL, JobRepository
 from hybrid_agent.training.spec import JobSpec
@@ -39,7 +40,6 @@ SSE_KEEPALIVE_S = 15.0
 SSE_BATCH = 500
 SSE_RETRY_AFTER_S = 5
 JOB_RETRY_AFTER_S = 30
-PAGE_DEFAULT, PAGE_MAX = 1000, 10_000
 
 
 class JobPublic(BaseModel):
@@ -97,11 +97,7 @@ class JobRecord(BaseModel):
     )
 
 
-class PlannerCallList(BaseModel):
-    items: list[PlannerCall]
-    total: int
-    limit: int
-    offset: int
+class JobPlannerCallList(PlannerCallList):
     folded: int = Field(
         0,
         description="Calls past the job's budget of stored calls: counted, not listed "
@@ -205,8 +201,8 @@ def list_jobs(
     store: StoreDep,
     status: Annotated[JobStatus | None, Query(description="Only jobs in this state.")] = None,
     kind: Annotated[Literal["train", "curriculum"] | None, Query()] = None,
-    limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
+    limit: ListLimit = LIST_DEFAULT,
+    offset: Offset = 0,
 ) -> JobList:
     repo = JobRepository(store)
     rows, total = repo.find(status=status, kind=kind, limit=limit, offset=offset)
@@ -243,7 +239,7 @@ def get_job_record(
     job_id: str,
     store: StoreDep,
     after: Annotated[int, Query(ge=0, le=MAX_INDEX, description="Events after this seq.")] = 0,
-    limit: Annotated[int, Query(ge=1, le=PAGE_MAX, description="Events per page.")] = PAGE_DEFAULT,
+    limit: PageLimit = PAGE_DEFAULT,
 ) -> JobRecord:
     """The record in pages of ``limit`` events (in seq order); ``next_after`` pages on."""
     repo = JobRepository(store)
@@ -265,20 +261,20 @@ def get_job_record(
 
 
 @router.get(
-    "/{job_id}/planner-calls", name="list_job_planner_calls", response_model=PlannerCallList
+    "/{job_id}/planner-calls", name="list_job_planner_calls", response_model=JobPlannerCallList
 )
 def list_job_planner_calls(
     job_id: str,
     store: StoreDep,
-    limit: Annotated[int, Query(ge=1, le=PAGE_MAX)] = PAGE_DEFAULT,
-    offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
-) -> PlannerCallList:
+    limit: PageLimit = PAGE_DEFAULT,
+    offset: Offset = 0,
+) -> JobPlannerCallList:
     """The job's planner calls in order, in pages."""
     repo = JobRepository(store)
     row = _job(repo, job_id)
     items, total = repo.planner_calls_page(job_id, limit=limit, offset=offset)
     folded = int((row.progress or {}).get("planner_calls", {}).get("folded", 0))
-    return PlannerCallList(items=items, total=total, limit=limit, offset=offset, folded=folded)
+    return JobPlannerCallList(items=items, total=total, limit=limit, offset=offset, folded=folded)
 
 
 def _sse(row: JobEventRow) -> str:

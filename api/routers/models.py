@@ -6,6 +6,7 @@ from fastapi import APIRouter, Query
 
 from api.deps import ModelsDep
 from api.errors import not_found
+from api.params import LIST_DEFAULT, ListLimit, Offset
 from api.schemas import ModelList, ModelPublic
 
 router = APIRouter(prefix="/v1/models", tags=["models"])
@@ -13,10 +14,16 @@ router = APIRouter(prefix="/v1/models", tags=["models"])
 
 @router.get("", name="list_models", response_model=ModelList)
 def list_models(
-    models: ModelsDep, env_id: str | None = Query(None, description="Only models for this env.")
+    models: ModelsDep,
+    env_id: str | None = Query(None, description="Only models for this env."),
+    limit: ListLimit = LIST_DEFAULT,
+    offset: Offset = 0,
 ) -> ModelList:
-    """Every registered executor with its metadata and metrics."""
-    return ModelList(items=[ModelPublic.from_row(r) for r in models.find(env_id=env_id)])
+    """The registered executors by name, with their metadata and metrics."""
+    rows, total = models.find_page(env_id=env_id, limit=limit, offset=offset)
+    return ModelList(
+        items=[ModelPublic.from_row(r) for r in rows], total=total, limit=limit, offset=offset
+    )
 
 
 @router.get("/{name}", name="get_model", response_model=ModelPublic)

@@ -13,7 +13,7 @@ import json
 from collections.abc import Callable
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import select
 
 from hybrid_agent.contracts import Analysis, EpisodeDigest, PlannerCall, Plot, Report
 from hybrid_agent.store.db import Store
@@ -109,12 +109,5 @@ class AnalysisRepository:
 
     def find(self, *, limit: int = 50, offset: int = 0) -> tuple[list[AnalysisRow], int]:
         """Newest first; one page and the total number of reports."""
-        with self.store.read() as s:
-            total = s.scalar(select(func.count()).select_from(AnalysisRow)) or 0
-            rows = s.scalars(
-                select(AnalysisRow)
-                .order_by(AnalysisRow.created_at.desc(), AnalysisRow.id)
-                .limit(limit)
-                .offset(offset)
-            ).all()
-        return list(rows), total
+        query = select(AnalysisRow).order_by(AnalysisRow.created_at.desc(), AnalysisRow.id)
+        return self.store.page(query, limit=limit, offset=offset)

@@ -20,11 +20,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import create_engine, event, text
+from sqlalchemy import Select, create_engine, event, func, select, text
 from sqlalchemy.engine import URL, Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -122,6 +122,9 @@ def make_engine(url: str) -> Engine:
         raise
 
 
+T = TypeVar("T")
+
+
 @dataclass
 class Store:
     """The database (through a session factory) and the artifacts directory."""
@@ -139,6 +142,15 @@ class Store:
     def read(self) -> Session:
         """A session for reads (use as a context manager)."""
         return self.sessions()
+
+    def page(self, query: Select[T], *, limit: int | None, offset: int) -> tuple[list[T], int]:
+        """``limit`` rows (None: all) of ``query`` (ordered) from ``offset``, and how many it
+        has in all: every paged list the service serves is read through here."""
+        count = select(func.count()).select_from(query.order_by(None).subquery())
+        with self.read() as s:
+            total = s.scalar(count) or 0
+            rows = s.scalars(query.limit(limit).offset(offset)).all()
+        return list(rows), int(total)
 
     def close(self) -> None:
         self.engine.dispose()

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select, update
+from sqlalchemy import select, update
 
 from hybrid_agent.contracts import STEP_ARRAYS, EpisodeRecord, PlannerCall, Strategy, StrategyChange
 from hybrid_agent.store.artifacts import read_npz, write_npz
@@ -253,34 +253,36 @@ class EpisodeRepository:
             )
             if value is not None
         ]
-        with self.store.read() as s:
-            total = s.scalar(select(func.count()).select_from(EpisodeRow).where(*filters)) or 0
-            rows = s.scalars(
-                select(EpisodeRow)
-                .where(*filters)
-                .order_by(EpisodeRow.created_at.desc(), EpisodeRow.id)
-                .limit(limit)
-                .offset(offset)
-            ).all()
-        return list(rows), total
+        query = select(EpisodeRow).where(*filters)
+        query = query.order_by(EpisodeRow.created_at.desc(), EpisodeRow.id)
+        return self.store.page(query, limit=limit, offset=offset)
 
     def planner_calls(self, episode_id: str) -> list[PlannerCall]:
-        with self.store.read() as s:
-            rows = s.scalars(
-                select(PlannerCallRow)
-                .where(PlannerCallRow.episode_id == episode_id)
-                .order_by(PlannerCallRow.seq)
-            ).all()
-        return [planner_call_from_row(r) for r in rows]
+        return self.planner_calls_page(episode_id, limit=None, offset=0)[0]
+
+    def planner_calls_page(
+        self, episode_id: str, *, limit: int | None, offset: int
+    ) -> tuple[list[PlannerCall], int]:
+        """``limit`` (None: all) of the episode's planner calls from ``offset``, and the total."""
+        query = select(PlannerCallRow).where(PlannerCallRow.episode_id == episode_id)
+        rows, total = self.store.page(
+            query.order_by(PlannerCallRow.seq), limit=limit, offset=offset
+        )
+        return [planner_call_from_row(r) for r in rows], total
 
     def strategies(self, episode_id: str) -> list[StrategyChange]:
-        with self.store.read() as s:
-            rows = s.scalars(
-                select(StrategyChangeRow)
-                .where(StrategyChangeRow.episode_id == episode_id)
-                .order_by(StrategyChangeRow.seq)
-            ).all()
-        return [
+        return self.strategies_page(episode_id, limit=None, offset=0)[0]
+
+    def strategies_page(
+        self, episode_id: str, *, limit: int | None, offset: int
+    ) -> tuple[list[StrategyChange], int]:
+        """``limit`` (None: all) of the episode's strategy changes from ``offset``, and the
+        total."""
+        query = select(StrategyChangeRow).where(StrategyChangeRow.episode_id == episode_id)
+        rows, total = self.store.page(
+            query.order_by(StrategyChangeRow.seq), limit=limit, offset=offset
+        )
+        changes = [
             StrategyChange(
                 step=r.step,
                 strategy=Strategy.model_validate(r.strategy),
@@ -290,6 +292,7 @@ class EpisodeRepository:
             )
             for r in rows
         ]
+        return changes, total
 
     def _dir(self, row: EpisodeRow) -> Path:
         if row.status != "succeeded" or row.artifacts is None:

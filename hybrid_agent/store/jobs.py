@@ -74,12 +74,8 @@ class JobRepository:
             query = query.where(JobRow.status == status)
         if kind is not None:
             query = query.where(JobRow.kind == kind)
-        with self.store.read() as s:
-            total = s.scalar(select(func.count()).select_from(query.subquery())) or 0
-            rows = s.scalars(
-                query.order_by(JobRow.created_at.desc(), JobRow.id).limit(limit).offset(offset)
-            ).all()
-        return list(rows), total
+        query = query.order_by(JobRow.created_at.desc(), JobRow.id)
+        return self.store.page(query, limit=limit, offset=offset)
 
     def with_status(self, *statuses: str) -> list[JobRow]:
         """Jobs in these states, oldest first (the order queued jobs start in)."""
@@ -285,16 +281,10 @@ class JobRepository:
         self, job_id: str, *, limit: int, offset: int
     ) -> tuple[list[PlannerCall], int]:
         """``limit`` planner calls from ``offset`` in order, and how many there are."""
-        where = PlannerCallRow.job_id == job_id
-        total = self.count_planner_calls(job_id)
-        with self.store.read() as s:
-            rows = s.scalars(
-                select(PlannerCallRow)
-                .where(where)
-                .order_by(PlannerCallRow.seq)
-                .limit(limit)
-                .offset(offset)
-            ).all()
+        query = select(PlannerCallRow).where(PlannerCallRow.job_id == job_id)
+        rows, total = self.store.page(
+            query.order_by(PlannerCallRow.seq), limit=limit, offset=offset
+        )
         return [planner_call_from_row(r) for r in rows], total
 
     def planner_calls(self, job_id: str) -> list[PlannerCall]:

@@ -164,13 +164,18 @@ class ModelRegistry:
             return s.scalar(select(ModelRow).where(ModelRow.name == name))
 
     def find(self, *, env_id: str | None = None) -> list[ModelRow]:
+        return self.find_page(env_id=env_id, limit=None, offset=0)[0]
+
+    def find_page(
+        self, *, env_id: str | None = None, limit: int | None, offset: int
+    ) -> tuple[list[ModelRow], int]:
+        """Models by name (of ``env_id`` only, when given): one page and how many in all."""
         if not matchable(env_id):
-            return []
+            return [], 0
         query = select(ModelRow).order_by(ModelRow.name)
         if env_id is not None:
             query = query.where(ModelRow.env_id == env_id)
-        with self.store.read() as s:
-            return list(s.scalars(query).all())
+        return self.store.page(query, limit=limit, offset=offset)
 
     def default_for(self, env_id: str) -> ModelRow | None:
         """The model an episode or session uses when none is named: shipped first, then newest."""

@@ -131,8 +131,9 @@
     status.textContent = "";
     const [steps, timeline, calls, video] = await Promise.all([
       loadSteps(e),
-      api(e.links.strategies).then((t) => t.items),
-      api(e.links.planner_calls).then((t) => t.items),
+      // both lists are paged: the largest page (10000) covers the plots of any but huge episodes
+      api(`${e.links.strategies}?limit=10000`).then((t) => t.items),
+      api(`${e.links.planner_calls}?limit=10000`).then((t) => t.items),
       videoPlayer(e, $("#video-box")),
     ]);
     const n = steps.length;

@@ -5,6 +5,7 @@
 (() => {
   const { el, $, clear, show, dl, badge, fmtNum, fmtDate, api, query, pages, flash } = HA;
   const PAGE_SIZE = 25;
+  const MODELS_MAX = 500; // /v1/models is paged: show the largest page it serves
   const params = () => new URLSearchParams(location.search);
 
   /* Filters live in the URL (shareable, survive reload); the form just rewrites it. */
@@ -58,7 +59,7 @@
 
   // ------------------------------------------------------------------ run an episode
   async function fillModels(select, envInput, wanted) {
-    const models = (await api("/v1/models")).items;
+    const models = (await api(`/v1/models${query({ limit: MODELS_MAX })}`)).items;
     const refresh = () => {
       const env = envInput.value.trim();
       const keep = select.value || wanted;
@@ -258,7 +259,7 @@
   pages.models = async () => {
     const form = $("#filters");
     bindFilters(form);
-    const list = await api(`/v1/models${query(filterValues(form))}`);
+    const list = await api(`/v1/models${query({ ...filterValues(form), limit: MODELS_MAX })}`);
     const box = $("#models");
     for (const m of list.items) box.append(HA.modelCard(m));
     show($("#empty"), list.items.length === 0);
