@@ -18,6 +18,9 @@ import pytest
 from db_backends import Databases
 from server_fixture import LiveServer, run_server, server_settings_for
 
+from hybrid_agent.store.models_registry import MODEL_NAME
+from hybrid_agent.store.rows import ID_PATTERN
+
 PROBLEM = "application/problem+json"
 HUGE = "93315752092206976108213567488"  # beyond SQLite's 64-bit integers
 DEEP = "[" * 50_000 + "]" * 50_000
@@ -233,6 +236,10 @@ def test_every_operation_declares_its_problem_responses(spec: dict[str, Any]) ->
         ("GET", "/v1/episodes/{episode_id}/video"): {"409"},
         ("POST", "/v1/analyses"): {"404", "409"},
         ("POST", "/v1/jobs/{job_id}/cancel"): {"409"},
+        ("POST", "/v1/episodes"): {"429"},
+        ("POST", "/v1/episodes/{episode_id}/cancel"): {"409"},
+        ("POST", "/v1/jobs"): {"409", "429"},
+        ("GET", "/v1/jobs/{job_id}/events"): {"429"},
         ("GET", "/readyz"): {"503"},
     }
     for (method, path), statuses in specific.items():
@@ -240,3 +247,48 @@ def test_every_operation_declares_its_problem_responses(spec: dict[str, Any]) ->
             missing.append(f"{method} {path}: {status} not declared")
     assert not missing, "\n".join(missing)
     assert "HTTPValidationError" not in json.dumps(spec)
+
+
+def test_every_path_id_and_the_last_event_id_are_bounded_in_the_schema(
+    spec: dict[str, Any],
+) -> None:
+    unbounded = []
+    for path, method, operation in _operations(spec):
+        for param in operation.get("parameters", []):
+            schema = param.get("schema", {})
+            if param["in"] == "path" and not ("pattern" in schema or "maxLength" in schema):
+                unbounded.append(f"{method} {path}: path {param['name']}")
+    assert not unbounded, "\n".join(unbounded)
+    ids = {
+        "/v1/sessions/{session_id}": "session_id",
+        "/v1/episodes/{episode_id}": "episode_id",
+        "/v1/jobs/{job_id}": "job_id",
+        "/v1/analyses/{analysis_id}": "analysis_id",
+    }
+    for path, name in ids.items():
+        (param,) = [p for p in spec["paths"][path]["get"]["parameters"] if p["name"] == name]
+        assert param["schema"]["pattern"] == ID_PATTERN and param["schema"]["maxLength"] == 32
+    (model,) = spec["paths"]["/v1/models/{name}"]["get"]["parameters"]
+    assert model["schema"]["pattern"] == MODEL_NAME.pattern
+    events = spec["paths"]["/v1/jobs/{job_id}/events"]["get"]["parameters"]
+    (header,) = [p for p in events if p["in"] == "header" and p["name"].lower() == "last-event-id"]
+    assert 19 <= _max_length(header["schema"]) <= 100  # room for any seq, and no more
+
+
+def _max_length(schema: dict[str, Any]) -> int:
+    """maxLength of a string schema, or of the string branch of an optional one."""
+    for branch in [schema, *schema.get("anyOf", [])]:
+        if "maxLength" in branch:
+            return int(branch["maxLength"])
+    raise AssertionError(f"no maxLength in {schema}")
+
+
+def test_an_id_of_the_wrong_form_names_nothing_and_an_overlong_last_event_id_is_refused(
+    server: LiveServer,
+) -> None:
+    c = server.client
+    for path in ("/v1/episodes/x", "/v1/jobs/" + "F" * 32, "/v1/analyses/" + "f" * 33):
+        r = c.get(path)
+        assert r.status_code == 404 and r.headers["content-type"] == PROBLEM, path
+    r = c.get("/v1/jobs/" + "f" * 32 + "/events", headers={"Last-Event-ID": "1" * 65})
+    assert r.status_code == 422 and r.headers["content-type"] == PROBLEM

@@ -19,7 +19,7 @@ from pydantic import BaseModel, Field
 
 from api.deps import SettingsDep, StoreDep
 from api.errors import ProblemError, field_error, not_found, problem_responses
-from api.params import LIST_DEFAULT, ListLimit, Offset
+from api.params import LIST_DEFAULT, AnalysisId, ListLimit, Offset
 from hybrid_agent.analysis.render_html import CSP, render_html
 from hybrid_agent.analysis.render_markdown import render_markdown
 from hybrid_agent.analysis.service import (
@@ -183,7 +183,7 @@ def negotiate(format: Format | None, accept: str | None) -> Format:
     },
 )
 def get_analysis(
-    analysis_id: str,
+    analysis_id: AnalysisId,
     store: StoreDep,
     format: Annotated[Format | None, Query(description="json (default), md or html.")] = None,
     accept: Annotated[str | None, Header()] = None,

@@ -11,7 +11,7 @@ from fastapi.responses import FileResponse
 
 from api.deps import EpisodesDep, ExecutorsDep, RunnerDep
 from api.errors import ProblemError, not_found, problem_responses, unprocessable
-from api.params import LIST_DEFAULT, PAGE_DEFAULT, ListLimit, Offset, PageLimit
+from api.params import LIST_DEFAULT, PAGE_DEFAULT, EpisodeId, ListLimit, Offset, PageLimit
 from api.schemas import (
     EpisodeCreate,
     EpisodeList,
@@ -92,7 +92,9 @@ def create_episode(
     response_model=EpisodePublic,
     responses=problem_responses(404, 409),
 )
-def cancel_episode(episode_id: str, episodes: EpisodesDep, runner: RunnerDep) -> EpisodePublic:
+def cancel_episode(
+    episode_id: EpisodeId, episodes: EpisodesDep, runner: RunnerDep
+) -> EpisodePublic:
     """Cancel: a queued episode at once; a running one stops at its next step (nothing of it
     is kept). Poll ``links.self`` until it is ``cancelled``."""
     row = _row(episodes, episode_id)
@@ -132,7 +134,7 @@ def list_episodes(
     response_model=EpisodePublic,
     responses=problem_responses(404),
 )
-def get_episode(episode_id: str, episodes: EpisodesDep) -> EpisodePublic:
+def get_episode(episode_id: EpisodeId, episodes: EpisodesDep) -> EpisodePublic:
     return EpisodePublic.from_row(_row(episodes, episode_id))
 
 
@@ -147,7 +149,7 @@ def _floats(values: np.ndarray) -> list[float | None]:
     responses=problem_responses(404, 409),
 )
 def get_episode_steps(
-    episode_id: str,
+    episode_id: EpisodeId,
     episodes: EpisodesDep,
     start: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
     stop: Annotated[int | None, Query(ge=0, le=MAX_INDEX)] = None,
@@ -183,7 +185,10 @@ def get_episode_steps(
     responses=problem_responses(404),
 )
 def get_episode_strategies(
-    episode_id: str, episodes: EpisodesDep, limit: PageLimit = PAGE_DEFAULT, offset: Offset = 0
+    episode_id: EpisodeId,
+    episodes: EpisodesDep,
+    limit: PageLimit = PAGE_DEFAULT,
+    offset: Offset = 0,
 ) -> StrategyTimeline:
     """The strategy timeline: each strategy with the step it took effect and where it came from."""
     _row(episodes, episode_id)
@@ -212,7 +217,10 @@ def get_episode_strategies(
     responses=problem_responses(404),
 )
 def get_episode_planner_calls(
-    episode_id: str, episodes: EpisodesDep, limit: PageLimit = PAGE_DEFAULT, offset: Offset = 0
+    episode_id: EpisodeId,
+    episodes: EpisodesDep,
+    limit: PageLimit = PAGE_DEFAULT,
+    offset: Offset = 0,
 ) -> PlannerCallList:
     """The planner calls in order: backend, model, hashes, latency, tokens, cache hit,
     fallback."""
@@ -230,7 +238,7 @@ def get_episode_planner_calls(
         **problem_responses(404, 409),
     },
 )
-def get_episode_video(episode_id: str, episodes: EpisodesDep) -> FileResponse:
+def get_episode_video(episode_id: EpisodeId, episodes: EpisodesDep) -> FileResponse:
     """The recorded video (animated GIF), found by episode id only."""
     row = _succeeded(episodes, episode_id)
     path = episodes.video_path(row)

@@ -15,7 +15,7 @@ from contextlib import asynccontextmanager
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, FastAPI, Header, Query, Request, Response
+from fastapi import APIRouter, FastAPI, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
@@ -23,7 +23,7 @@ from starlette.types import Receive, Scope, Send
 
 from api.deps import SettingsDep, StoreDep
 from api.errors import ProblemError, field_error, not_found, problem_responses, unprocessable
-from api.params import LIST_DEFAULT, PAGE_DEFAULT, ListLimit, Offset, PageLimit
+from api.params import LIST_DEFAULT, PAGE_DEFAULT, JobId, LastEventId, ListLimit, Offset, PageLimit
 from api.schemas import PlannerCallList
 from api.validation import MAX_INDEX
 from hybrid_agent.config import Settings
@@ -210,7 +210,7 @@ def list_jobs(
 
 
 @router.get("/{job_id}", name="get_job", response_model=JobPublic)
-def get_job(job_id: str, store: StoreDep) -> JobPublic:
+def get_job(job_id: JobId, store: StoreDep) -> JobPublic:
     repo = JobRepository(store)
     return _public(repo, _job(repo, job_id))
 
@@ -222,7 +222,7 @@ def get_job(job_id: str, store: StoreDep) -> JobPublic:
     response_model=JobPublic,
     responses=problem_responses(409),
 )
-def cancel_job(job_id: str, store: StoreDep, request: Request) -> JobPublic:
+def cancel_job(job_id: JobId, store: StoreDep, request: Request) -> JobPublic:
     """Cancel: a queued job at once; a running one stops at its next report and checkpoints."""
     repo = JobRepository(store)
     before = _job(repo, job_id)
@@ -236,7 +236,7 @@ def cancel_job(job_id: str, store: StoreDep, request: Request) -> JobPublic:
 
 @router.get("/{job_id}/record", name="get_job_record", response_model=JobRecord)
 def get_job_record(
-    job_id: str,
+    job_id: JobId,
     store: StoreDep,
     after: Annotated[int, Query(ge=0, le=MAX_INDEX, description="Events after this seq.")] = 0,
     limit: PageLimit = PAGE_DEFAULT,
@@ -264,7 +264,7 @@ def get_job_record(
     "/{job_id}/planner-calls", name="list_job_planner_calls", response_model=JobPlannerCallList
 )
 def list_job_planner_calls(
-    job_id: str,
+    job_id: JobId,
     store: StoreDep,
     limit: PageLimit = PAGE_DEFAULT,
     offset: Offset = 0,
@@ -293,11 +293,11 @@ def _is_final(row: JobEventRow) -> bool:
     responses={200: {"content": {"text/event-stream": {}}}, **problem_responses(429)},
 )
 async def stream_job_events(
-    job_id: str,
+    job_id: JobId,
     store: StoreDep,
     settings: SettingsDep,
     request: Request,
-    last_event_id: Annotated[str | None, Header()] = None,
+    last_event_id: LastEventId = None,
     after: Annotated[
         int | None, Query(ge=0, le=MAX_INDEX, description="Start after this seq.")
     ] = None,

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Query
 
 from api.deps import ModelsDep
 from api.errors import not_found
-from api.params import LIST_DEFAULT, ListLimit, Offset
+from api.params import LIST_DEFAULT, ListLimit, ModelName, Offset
 from api.schemas import ModelList, ModelPublic
 
 router = APIRouter(prefix="/v1/models", tags=["models"])
@@ -27,7 +27,7 @@ def list_models(
 
 
 @router.get("/{name}", name="get_model", response_model=ModelPublic)
-def get_model(name: str, models: ModelsDep) -> ModelPublic:
+def get_model(name: ModelName, models: ModelsDep) -> ModelPublic:
     row = models.get(name)
     if row is None:
         raise not_found("model", name)

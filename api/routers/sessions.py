@@ -15,9 +15,9 @@ import asyncio
 import re
 import secrets
 import time
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Path, Request, Response, status
+from fastapi import APIRouter, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -32,6 +32,7 @@ from api.errors import (
     unprocessable,
 )
 from api.metrics import Metrics
+from api.params import SessionId
 from api.schemas import (
     ActRequest,
     Decision,
@@ -58,7 +59,6 @@ from hybrid_agent.serving import (
 from hybrid_agent.store import is_id
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
-SessionId = Annotated[str, Path(description="The id `create_session` returned.")]
 JSON = "application/json"
 
 

@@ -38,7 +38,8 @@ def new_id() -> str:
     return uuid.uuid4().hex
 
 
-_ID = re.compile(r"^[0-9a-f]{32}$")
+ID_PATTERN = r"^[0-9a-f]{32}$"  # what new_id() gives: 32 lowercase hex digits
+_ID = re.compile(ID_PATTERN)
 
 
 def is_id(value: str) -> bool:
