@@ -20,7 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
 
 from hybrid_agent.agent import NO_PLANNER
-from hybrid_agent.config import Settings
+from hybrid_agent.config import Settings, redact
 from hybrid_agent.contracts import PlannerCall, PlannerOptions
 from hybrid_agent.envs import make_env
 from hybrid_agent.serving.agents import close_agent, served_agent, served_cadence
@@ -167,7 +167,9 @@ class EpisodeRunner:
             else:
                 if not self._stopping.is_set():
                     log.exception("episode %s failed", episode_id)
-                self.repo.fail(episode_id, f"{type(e).__name__}: {e}")
+                # The message is stored and served: it may quote what an endpoint was sent.
+                error = redact(f"{type(e).__name__}: {e}", self.settings.secrets())
+                self.repo.fail(episode_id, error)
         finally:
             with self._lock:
                 self._unfinished.discard(episode_id)
