@@ -67,7 +67,7 @@ def test_video_pinball_plays_with_the_trained_executor_by_default(
     assert e["length"] == 300
     strategies = c.get(e["links"]["strategies"]).json()["items"]
     if planner is None:
-        # Alone and greedy, this executor seldom launches the ball (benchmarks/RESULTS.md).
+        # The executor alone: no planner, no strategies.
         assert e["planner"]["kind"] == "none" and strategies == []
     else:
         assert strategies and strategies[0]["strategy"]["rules"]
