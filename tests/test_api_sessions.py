@@ -190,10 +190,13 @@ def test_planner_strategy_in_force_in_a_server_env(server: LiveServer) -> None:
         planner={"kind": "rules", "mode": "sync", "every_n": 100},
     )
     assert s["planner"] == {"kind": "rules", "mode": "sync", "every_n": 100}
-    for _ in range(5):  # the ball waits on the plunger: the launch rule holds
+    for step in range(5):
         d = c.post(s["links"]["step"]).json()
         assert d["strategy"]["rules"][0]["allowed_actions"] == ["DOWN", "FIRE"]
-        assert d["strategy_source"] == "rules" and d["action_name"] in ("DOWN", "FIRE")
+        assert d["strategy_source"] == "rules"
+        if step == 0:  # the episode starts with the ball on the plunger: the launch rule holds
+            assert d["action_name"] in ("DOWN", "FIRE")
+        # (a trained executor may launch the ball within a few steps; then the rule lets go)
 
 
 def test_client_sent_features_drive_the_rules(server: LiveServer) -> None:
