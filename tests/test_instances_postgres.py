@@ -15,22 +15,21 @@ import signal
 import socket
 import subprocess
 import sys
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import httpx
 import pytest
 from db_backends import PostgresCluster
+from waiting import wait_for
 
 from hybrid_agent.config import get_settings
 from hybrid_agent.store import Store, open_store
 from hybrid_agent.store.jobs import JobRepository
 
-T = TypeVar("T")
 REPO = Path(__file__).resolve().parents[1]
 LEASE_S = 10  # instance lease of the test servers (the default is 30 s)
 STALE_S = 15  # when a job without a heartbeat is lost (the default is 30 s)
@@ -42,17 +41,6 @@ LONG_JOB = {
     "eval": {"every_steps": 500, "episodes": 1},
     "checkpoint_every": 500,
 }
-
-
-def wait_for(fetch: Callable[[], T], until: Callable[[T], bool], what: str, timeout_s: float) -> T:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = fetch()
-        if until(value):
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not within {timeout_s} s; last: {value!r}")
-        time.sleep(0.1)
 
 
 @dataclass

@@ -6,12 +6,13 @@ from __future__ import annotations
 import os
 import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import pytest
 from db_backends import Databases
+from waiting import wait_for
 
 from hybrid_agent.config import Settings, get_settings
 from hybrid_agent.store import JobRow, ModelRegistry, Store, open_store
@@ -21,21 +22,9 @@ from hybrid_agent.training.curriculum import RUNNER_STATE_FILE, RunnerState
 from hybrid_agent.training.spec import JobSpec
 from hybrid_agent.training.supervisor import JobSupervisor, SupervisorOptions
 
-T = TypeVar("T")
 FAST = SupervisorOptions(poll_s=0.1, stale_after_s=5.0, cancel_grace_s=30.0, stop_grace_s=30.0)
 # Small CartPole runs: learning starts early, a small replay (checkpoints stay small).
 CARTPOLE = {"learning_starts": 200, "buffer_size": 5_000}
-
-
-def wait_for(fetch: Callable[[], T], until: Callable[[T], bool], timeout_s: float = 120.0) -> T:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = fetch()
-        if until(value):
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not reached within {timeout_s} s; last: {value!r}")
-        time.sleep(0.05)
 
 
 @pytest.fixture
@@ -55,6 +44,7 @@ def finished(repo: JobRepository, job_id: str, timeout_s: float = 180.0) -> JobR
     return wait_for(
         lambda: repo.get(job_id),
         lambda j: j is not None and j.status in ("succeeded", "failed", "cancelled"),
+        "the job to finish",
         timeout_s,
     )  # type: ignore[return-value]
 

@@ -8,8 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 from openai_stub import (  # noqa: F401  (openai_stub_fixture registers the `openai_stub` fixture)
@@ -18,6 +17,7 @@ from openai_stub import (  # noqa: F401  (openai_stub_fixture registers the `ope
     openai_stub_fixture,
 )
 from pydantic import ValidationError
+from waiting import wait_until
 
 from hybrid_agent.config import PlannerSettings, get_settings
 from hybrid_agent.contracts import Planned, PlanningContext, Strategy
@@ -33,14 +33,6 @@ CTX = PlanningContext(
 )
 LLM_ANSWER = Strategy(action_bias={"RIGHT": 0.7}, horizon=8, rationale="Lean right.")
 RULES_ANSWER = RulesPlanner().strategy(CTX).value
-
-
-def wait_until(condition: Callable[[], bool], what: str, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout_s} s: {what}")
-        time.sleep(0.01)
 
 
 @pytest.fixture

@@ -8,8 +8,7 @@ backend only (it is not a ``test_api_*`` module, conftest.py)."""
 from __future__ import annotations
 
 import base64
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -18,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 from server_fixture import LiveServer, run_server, server_settings_for
+from waiting import wait_until
 
 from hybrid_agent.executor import load_network
 from hybrid_agent.executor.batching import ActBatcher
@@ -54,13 +54,6 @@ def act_body(obs: np.ndarray) -> dict[str, str]:
     return {"observation_b64": base64.b64encode(obs.tobytes()).decode()}
 
 
-def wait_for(condition: Callable[[], bool], what: str) -> None:
-    deadline = time.monotonic() + WAIT_S
-    while not condition():
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.01)
-
-
 def batch_counts(live: LiveServer) -> dict[float, float]:
     """Cumulative histogram of the batch sizes (upper bound -> count) from /metrics."""
     text = live.client.get("/metrics").text
@@ -87,7 +80,7 @@ def test_acts_that_arrive_together_share_one_forward_and_get_their_own_answer(
                 pool.submit(client.post, s["links"]["act"], json=act_body(frames(i)))
                 for i, s in enumerate(sessions)
             ]
-            wait_for(lambda: batcher(server).queued == len(sessions), "the acts to queue")
+            wait_until(lambda: batcher(server).queued == len(sessions), "the acts to queue")
         answers = [f.result() for f in futures]
     after = batch_counts(server)
     # Exactly one more forward of 6 (buckets <= 4 unchanged, bucket <= 8 one more).
@@ -113,7 +106,7 @@ def test_a_full_act_queue_answers_429_with_retry_after(server: LiveServer) -> No
                 pool.submit(client.post, s["links"]["act"], json=act_body(frames(i)))
                 for i, s in enumerate(sessions[:6])
             ]
-            wait_for(lambda: batcher(server).queued == 6, "the queue to fill")
+            wait_until(lambda: batcher(server).queued == 6, "the queue to fill")
             refused = client.post(sessions[6]["links"]["act"], json=act_body(frames(6)))
         assert refused.status_code == 429
         assert refused.headers["retry-after"] == "1"
@@ -132,7 +125,7 @@ def test_two_acts_of_one_session_are_served_one_after_the_other(server: LiveServ
     ):
         with batcher(server).hold():
             first = pool.submit(client.post, s["links"]["act"], json=act_body(frames(1)))
-            wait_for(lambda: batcher(server).queued == 1, "the first act to queue")
+            wait_until(lambda: batcher(server).queued == 1, "the first act to queue")
             # The second finds the session busy and waits for its lock in a thread, so the
             # event loop stays free: the service still answers while the first is held.
             second = pool.submit(client.post, s["links"]["act"], json=act_body(frames(2)))
