@@ -1,0 +1,181 @@
+"""Where one DQN update's time goes, and whether `torch.compile` of the networks pays.
+
+    python -m benchmarks.update_profile [--preset videopinball] [--threads 1] [--rounds 5]
+        [--updates 8] [--no-compile] [--set KEY=VALUE ...]
+
+`DQNUpdate.step` of the preset's networks on random batches (uint8 frames; the cost of an
+update does not depend on the pixels), in one process:
+
+- a `torch.profiler` table of the top ops by self CPU time over `--updates` updates, and the
+  share of the convolutions and matrix products (what no overhead cut can shrink);
+- an interleaved A/B of `eager` against `compiled` (both networks under `torch.compile`,
+  inductor on CPU): `--rounds` rounds of `--updates` updates each side, medians, and the time of
+  the compiled side's first update (compilation included).
+
+Interleaving makes the ratio hold up on a busy machine; the milliseconds do not. The JSON last
+line has the op shares, the medians, `compiled_ratio` (compiled / eager ms, < 1 is faster) and
+`first_compiled_update_s`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import (
+    add_config_argument,
+    add_threads_argument,
+    emit_json,
+    log,
+    machine_info,
+    our_config,
+    positive_int,
+    print_table,
+    set_threads,
+)
+
+# Ops whose cost is arithmetic (what a faster kernel or fewer FLOPs, not less overhead, cuts).
+COMPUTE_OPS = ("aten::mkldnn_convolution", "aten::convolution_backward", "aten::addmm", "aten::mm")
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="python -m benchmarks.update_profile", description=__doc__.splitlines()[0]
+    )
+    p.add_argument("--preset", default="videopinball")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="default: the preset's")
+    p.add_argument("--rounds", type=positive_int, default=5)
+    p.add_argument("--updates", type=positive_int, default=8, help="updates per round")
+    p.add_argument("--no-compile", action="store_true", help="profile only")
+    add_threads_argument(p, default=1)
+    add_config_argument(p)
+    return p.parse_args(argv)
+
+
+def _update(config: Any, obs_shape: tuple[int, ...], n_actions: int) -> Any:
+    import torch
+
+    from hybrid_agent.executor.networks import build_q_network
+    from hybrid_agent.executor.update import DQNUpdate
+
+    torch.manual_seed(0)
+    online = build_q_network(config, obs_shape, n_actions)
+    target = build_q_network(config, obs_shape, n_actions)
+    return DQNUpdate(config=config, online=online, target=target)
+
+
+def _batches(config: Any, obs_shape: tuple[int, ...], n_actions: int, n: int) -> list[Any]:
+    from hybrid_agent.executor.replay import ReplaySample
+
+    rng = np.random.default_rng(0)
+    b = config.batch_size
+    frames = (b, *obs_shape)
+    return [
+        ReplaySample(
+            obs=rng.integers(0, 256, frames, dtype=np.uint8),
+            actions=rng.integers(0, n_actions, b),
+            returns=rng.random(b, dtype=np.float32),
+            next_obs=rng.integers(0, 256, frames, dtype=np.uint8),
+            discounts=np.full(b, config.gamma**config.n_step, np.float32),
+            indices=np.arange(b),
+        )
+        for _ in range(n)
+    ]
+
+
+def _ms_per_update(update: Any, batches: list[Any]) -> float:
+    start = time.perf_counter()
+    for batch in batches:
+        update.step(batch)
+    return (time.perf_counter() - start) / len(batches) * 1e3
+
+
+def profile_ops(update: Any, batches: list[Any]) -> list[dict[str, Any]]:
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for batch in batches:
+            update.step(batch)
+    events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
+    total = sum(e.self_cpu_time_total for e in events)
+    events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
+    return [
+        {"op": e.key, "share": e.self_cpu_time_total / total, "calls": e.count}
+        for e in events
+    ]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    set_threads(args.threads)
+    import torch
+
+    from hybrid_agent.executor.config import bf16_enabled
+
+    fixed = {} if args.batch_size is None else {"batch_size": args.batch_size}
+    config = our_config(args.preset, args.set, **fixed)
+    if config.network != "nature_cnn":
+        raise SystemExit(f"--preset {args.preset}: this profiles the Atari CNN's update")
+    obs_shape, n_actions = (4, 84, 84), 6
+    batches = _batches(config, obs_shape, n_actions, args.updates)
+    eager = _update(config, obs_shape, n_actions)
+    for batch in batches[:3]:  # kernel selection and allocator warm-up
+        eager.step(batch)
+    ops = profile_ops(eager, batches)
+    compute = sum(o["share"] for o in ops if o["op"] in COMPUTE_OPS)
+    print_table(
+        f"top ops of {args.updates} updates ({args.preset}, batch {config.batch_size}, "
+        f"bf16 {bf16_enabled(config)}, {args.threads} thread(s))",
+        ["op", "self CPU share", "calls"],
+        [[o["op"], f"{o['share']:.1%}", o["calls"]] for o in ops[:12]],
+    )
+    print(f"convolutions + matrix products: {compute:.1%} of self CPU time")
+
+    result: dict[str, Any] = {
+        "benchmark": "update_profile",
+        **machine_info(args.threads),
+        "preset": args.preset,
+        "batch_size": config.batch_size,
+        "bf16": bf16_enabled(config),
+        "config_overrides": list(args.set),
+        "top_ops": ops[:12],
+        "compute_share": compute,
+    }
+    if not args.no_compile:
+        compiled = _update(config, obs_shape, n_actions)
+        compiled.online = torch.compile(compiled.online)
+        compiled.target = torch.compile(compiled.target)
+        log("[update_profile] compiling (the first compiled update) ...")
+        start = time.perf_counter()
+        compiled.step(batches[0])
+        first_s = time.perf_counter() - start
+        for batch in batches[:3]:
+            compiled.step(batch)
+        sides = {"eager": eager, "compiled": compiled}
+        times: dict[str, list[float]] = {k: [] for k in sides}
+        for _ in range(args.rounds):
+            for name, update in sides.items():
+                times[name].append(_ms_per_update(update, batches))
+        medians = {k: statistics.median(v) for k, v in times.items()}
+        print_table(
+            "ms per update (interleaved rounds)",
+            ["side", "median ms", "rounds"],
+            [[k, round(medians[k], 2), [round(x, 1) for x in times[k]]] for k in sides],
+        )
+        result.update(
+            eager_ms=medians["eager"],
+            compiled_ms=medians["compiled"],
+            compiled_ratio=medians["compiled"] / medians["eager"],
+            first_compiled_update_s=first_s,
+        )
+    emit_json(result)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
