@@ -342,6 +342,26 @@ def test_reward_suggestions_naming_unknown_features_are_skipped() -> None:
     assert skipped[0]["reason"] == "reward_spec.terms.0.feature: unknown feature 'ball_y'"
 
 
+def test_reward_suggestions_of_one_analysis_add_up() -> None:
+    # Video Pinball's digest names both a nudge collapse and early deaths: the next stage gets
+    # the nudge charge AND the life penalty, not only the last suggestion's spec.
+    nudge = RewardSpec(terms=[RewardTerm(signal="action", action="LEFTFIRE", weight=-50.0)])
+    life = RewardSpec(terms=[RewardTerm(signal="life_lost", weight=-100.0)])
+    analysis = _analysis(
+        Suggestion(target="reward_spec", reward_spec=nudge, rationale="nudges"),
+        Suggestion(target="reward_spec", reward_spec=life, rationale="lives"),
+    )
+    stages, applied, skipped = apply_suggestions(
+        analysis,
+        [CurriculumStage(name="next", budget_steps=100)],
+        env_id="ALE/VideoPinball-v5",
+        taken=set(),
+    )
+    assert stages[0].reward is not None
+    assert stages[0].reward.terms == [*nudge.terms, *life.terms]
+    assert [a["rationale"] for a in applied] == ["nudges", "lives"] and skipped == []
+
+
 def _collapsed_episode() -> EpisodeRecord:
     n = 200
     steps = {name: np.zeros(n, dtype=dtype) for name, dtype in STEP_ARRAYS.items()}

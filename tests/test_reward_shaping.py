@@ -257,3 +257,25 @@ def test_describer_for_plugs_into_the_wrapper() -> None:
     assert info["raw_reward"] == -1.0
     assert reward == pytest.approx(-1.0 + 0.99 * float(after[1]) - float(obs[1]), abs=1e-9)
     assert float(after[1]) != float(obs[1])  # the velocity changed: the term is not zero
+
+
+def test_combined_specs_keep_every_distinct_term_and_the_first_weight() -> None:
+    nudge = RewardTerm(signal="action", action="LEFTFIRE", weight=-50.0)
+    life = RewardTerm(signal="life_lost", weight=-100.0)
+    first = RewardSpec(terms=[nudge], clip=500.0, rationale="nudges")
+    second = RewardSpec(
+        terms=[RewardTerm(signal="action", action="LEFTFIRE", weight=-1.0), life],
+        clip=100.0,
+        gamma=0.5,
+        rationale="lives",
+    )
+    both = first.combined(second)
+    assert both.terms == [nudge, life]  # the duplicate LEFTFIRE term keeps -50
+    assert both.clip == 100.0 and both.gamma == 0.99 and both.rationale == "nudges; lives"
+    assert RewardSpec().combined(first).terms == [nudge]
+
+
+def test_combining_past_the_term_limit_raises() -> None:
+    many = RewardSpec(terms=[RewardTerm(signal="step", weight=-1.0)] * 16)
+    with pytest.raises(ValueError, match="16"):
+        many.combined(RewardSpec(terms=[RewardTerm(signal="terminal", weight=-1.0)]))

@@ -50,6 +50,25 @@ class RewardSpec(Answer):
     gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount of the potential terms.")
     rationale: str = Field("", max_length=280)
 
+    def combined(self, other: RewardSpec) -> RewardSpec:
+        """Both specs' terms in one (a term of ``other`` on a signal/action/feature this spec
+        already has is left out: the first spec's weight holds), the tighter clip, this
+        spec's gamma. Raises ValueError past 16 terms."""
+
+        def key(t: RewardTerm) -> tuple[str, str | None, str | None]:
+            return (t.signal, t.action, t.feature)
+
+        have = {key(t) for t in self.terms}
+        terms = [*self.terms, *(t for t in other.terms if key(t) not in have)]
+        clips = [c for c in (self.clip, other.clip) if c is not None]
+        rationale = "; ".join(r for r in (self.rationale, other.rationale) if r)
+        return RewardSpec(
+            terms=terms,
+            clip=min(clips) if clips else None,
+            gamma=self.gamma,
+            rationale=rationale[:280],
+        )
+
     def problems(self, action_names: list[str], features: list[str]) -> list[str]:
         """Action or feature names that this environment doesn't have."""
         out = []

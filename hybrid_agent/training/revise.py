@@ -18,6 +18,7 @@ from hybrid_agent.contracts import (
     EpisodeRecord,
     Planner,
     PlannerCall,
+    RewardSpec,
     Suggestion,
 )
 from hybrid_agent.training.curriculum import Revision, Trainee
@@ -39,6 +40,9 @@ def apply_suggestions(
     stages = list(remaining)
     applied: list[dict[str, Any]] = []
     skipped: list[dict[str, Any]] = []
+    # Reward specs suggested by this analysis: each replaces the next stage's own, and
+    # together they add up (a nudge charge and a life penalty for two findings of one run).
+    suggested: RewardSpec | None = None
 
     def skip(s: Suggestion, why: str) -> None:
         skipped.append({"target": s.target, "rationale": s.rationale, "reason": why})
@@ -56,7 +60,13 @@ def apply_suggestions(
             if problems:
                 skip(s, describe(problems))
                 continue
-            stages[0] = stages[0].model_copy(update={"reward": s.reward_spec})
+            try:
+                spec = s.reward_spec if suggested is None else suggested.combined(s.reward_spec)
+            except ValueError as e:  # more terms than a spec may hold
+                skip(s, f"can't add its terms to the suggested ones: {e}")
+                continue
+            suggested = spec
+            stages[0] = stages[0].model_copy(update={"reward": spec})
         elif s.target == "hyperparameters" and s.hyperparameters:
             floor = next(
                 (s.hyperparameters[k] for k in EPSILON_KEYS if k in s.hyperparameters), None
