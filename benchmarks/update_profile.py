@@ -104,10 +104,7 @@ def profile_ops(update: Any, batches: list[Any]) -> list[dict[str, Any]]:
     events = [e for e in prof.key_averages() if e.self_cpu_time_total > 0]
     total = sum(e.self_cpu_time_total for e in events)
     events.sort(key=lambda e: e.self_cpu_time_total, reverse=True)
-    return [
-        {"op": e.key, "share": e.self_cpu_time_total / total, "calls": e.count}
-        for e in events
-    ]
+    return [{"op": e.key, "share": e.self_cpu_time_total / total, "calls": e.count} for e in events]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
