@@ -206,7 +206,7 @@ def fmt(value: Any) -> str:
 def print_table(title: str, headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
     """Print ``rows`` under ``headers``; the first column (a label) left-aligned, the rest right."""
     cells = [[fmt(v) for v in row] for row in rows]
-    widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(headers)]
+    widths = [max([len(h), *(len(r[i]) for r in cells)]) for i, h in enumerate(headers)]
 
     def line(values: Sequence[str]) -> str:
         pairs = enumerate(zip(values, widths, strict=True))

@@ -159,6 +159,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         log(f"arm {arm}: {args.games} games")
         arms[arm] = play_arm(arm, args)
         arms[arm]["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    tests = comparisons(arms)
+    result = {
+        "benchmark": "videopinball_arms",
+        "env_id": ENV_ID,
+        "seed_base": SEED_BASE,
+        "machine": machine_info(args.threads),
+        "arms": arms,
+        "welch": tests,
+    }
+    # Saved before the tables: minutes of games must not hang on the printing.
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1) + "\n")
     random_mean = arms["random"]["mean"] if "random" in arms else None
     rows = [
         [
@@ -178,7 +190,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         ["arm", "games", "mean", "median", "std", "x random", "mean length"],
         rows,
     )
-    tests = comparisons(arms)
     print_table(
         "Welch's t-test (two-sided)",
         ["a", "b", "mean b - a", "t", "p"],
@@ -187,16 +198,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             for c in tests
         ],
     )
-    result = {
-        "benchmark": "videopinball_arms",
-        "env_id": ENV_ID,
-        "seed_base": SEED_BASE,
-        "machine": machine_info(args.threads),
-        "arms": arms,
-        "welch": tests,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1) + "\n")
     emit_json(
         {k: v for k, v in result.items() if k != "arms"}
         | {"means": {a: arms[a]["mean"] for a in arms}}
