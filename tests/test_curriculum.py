@@ -328,8 +328,28 @@ def test_an_exploration_suggestion_only_raises_the_floor() -> None:
         )
     )
     floor = [CurriculumStage(name="s", epsilon=0.1, budget_steps=100)]
-    stages, _, _ = apply_suggestions(analysis, floor, env_id="CartPole-v1", taken=set())
-    assert stages[0].epsilon == 0.1
+    stages, applied, skipped = apply_suggestions(analysis, floor, env_id="CartPole-v1", taken=set())
+    assert stages[0].epsilon == 0.1 and applied == []
+    assert skipped[0]["reason"] == "no change: exploration never goes below 0.1 in that stage"
+
+
+def test_a_floor_the_schedule_already_keeps_is_a_no_op() -> None:
+    # Measured on Video Pinball: the seed preset's epsilon ends at 0.1, and "explore more"
+    # answered with a floor of 0.1, recorded as applied while it changed nothing.
+    analysis = _analysis(
+        Suggestion(
+            target="hyperparameters", hyperparameters={"exploration_final_eps": 0.1}, rationale="x"
+        )
+    )
+    plain = [CurriculumStage(name="s", budget_steps=100)]
+    stages, applied, skipped = apply_suggestions(
+        analysis, plain, env_id="CartPole-v1", taken=set(), min_epsilon=0.1
+    )
+    assert stages == plain and applied == [] and "never goes below 0.1" in skipped[0]["reason"]
+    stages, applied, _ = apply_suggestions(
+        analysis, plain, env_id="CartPole-v1", taken=set(), min_epsilon=0.05
+    )
+    assert stages[0].epsilon == 0.1 and [a["rationale"] for a in applied] == ["x"]
 
 
 def test_reward_suggestions_naming_unknown_features_are_skipped() -> None:

@@ -31,11 +31,19 @@ DIGEST_EPISODES = 2
 
 
 def apply_suggestions(
-    analysis: Analysis, remaining: list[CurriculumStage], *, env_id: str, taken: set[str]
+    analysis: Analysis,
+    remaining: list[CurriculumStage],
+    *,
+    env_id: str,
+    taken: set[str],
+    min_epsilon: float = 0.0,
 ) -> tuple[list[CurriculumStage], list[dict[str, Any]], list[dict[str, Any]]]:
     """``remaining`` with the usable suggestions applied; and what was applied / skipped, why.
 
     ``taken`` are the names of stages already run (a new stage may not reuse them).
+    ``min_epsilon`` is the lowest epsilon the learner's own schedule ever reaches (its final
+    epsilon; 0 under Boltzmann): an exploration floor at or below it would change nothing, so
+    such a suggestion is skipped as a no-op rather than recorded as applied.
     """
     stages = list(remaining)
     applied: list[dict[str, Any]] = []
@@ -74,8 +82,12 @@ def apply_suggestions(
             if not isinstance(floor, float | int) or isinstance(floor, bool):
                 skip(s, f"can't change {sorted(s.hyperparameters)} in a running job")
                 continue
-            epsilon = max(float(floor), stages[0].epsilon or 0.0)
-            stages[0] = stages[0].model_copy(update={"epsilon": min(1.0, epsilon)})
+            current = max(min_epsilon, stages[0].epsilon or 0.0)
+            epsilon = min(1.0, float(floor))
+            if epsilon <= current:
+                skip(s, f"no change: exploration never goes below {current:g} in that stage")
+                continue
+            stages[0] = stages[0].model_copy(update={"epsilon": epsilon})
         else:
             skip(s, f"{s.target} suggestions don't apply to training")
             continue
@@ -97,12 +109,14 @@ class PlannerReviser:
         record: Callable[[CurriculumStage, int, int], list[EpisodeRecord]],
         on_call: Callable[[PlannerCall], None],
         seed: int = 0,
+        min_epsilon: float = 0.0,
     ) -> None:
         self.planner = planner
         self.env_id = env_id
         self.record = record
         self.on_call = on_call
         self.seed = seed
+        self.min_epsilon = min_epsilon  # see apply_suggestions
 
     def revise(
         self,
@@ -118,7 +132,11 @@ class PlannerReviser:
         planned = self.planner.analyze(summary)
         self.on_call(planned.call)
         stages, applied, skipped = apply_suggestions(
-            planned.value, remaining, env_id=self.env_id, taken={s.name for s in done}
+            planned.value,
+            remaining,
+            env_id=self.env_id,
+            taken={s.name for s in done},
+            min_epsilon=self.min_epsilon,
         )
         return Revision(
             stages=stages,

@@ -184,12 +184,14 @@ def _runner(
 ) -> CurriculumRunner:
     reviser = None
     if spec.kind == "curriculum" and spec.revise:
+        config = trainee.dqn.config
         reviser = PlannerReviser(
             planner=planner,
             env_id=spec.env_id,
             record=trainee.record_episodes,
             on_call=sink.planner_call,
             seed=spec.seed,
+            min_epsilon=config.exploration_final_eps if config.exploration == "epsilon" else 0.0,
         )
     schedule = spec.schedule()
     return CurriculumRunner(
