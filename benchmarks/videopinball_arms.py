@@ -61,6 +61,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--every-n", type=positive_int, default=100, help="planner cadence")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="results JSON (merged)")
+    p.add_argument(
+        "--seed-base",
+        type=int,
+        default=SEED_BASE,
+        help="game i resets with seed-base + i; the default is the reported protocol's, "
+        "another (e.g. 2000000) gives validation games for choosing a checkpoint",
+    )
     args = p.parse_args(argv)
     args.arm_list = [a.strip() for a in args.arms.split(",") if a.strip()]
     unknown = sorted(set(args.arm_list) - set(ARMS))
@@ -86,9 +93,9 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
     start = time.perf_counter()
     model: str | None = None
     if arm == "random":
-        env = make_env(ENV_ID, seed=SEED_BASE)
+        env = make_env(ENV_ID, seed=args.seed_base)
         returns, lengths = play_episodes(
-            lambda _obs: int(env.action_space.sample()), env, args.games, SEED_BASE
+            lambda _obs: int(env.action_space.sample()), env, args.games, args.seed_base
         )
     else:
         # A DQN, not a bare network: its executor (exploration RNG included) is built exactly as
@@ -99,7 +106,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
             dqn = DQN.load(args.model)
             model = str(args.model)
         # The model's space overrides (nudge=0) shape the env it plays, as the service does.
-        env = make_env(ENV_ID, seed=SEED_BASE, **dqn.env_overrides)
+        env = make_env(ENV_ID, seed=args.seed_base, **dqn.env_overrides)
         agent = HybridAgent(
             executor=dqn.executor,
             env_id=ENV_ID,
@@ -109,7 +116,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         )
         returns, lengths = [], []
         for i in range(args.games):
-            record = agent.run_episode(env, seed=SEED_BASE + i)
+            record = agent.run_episode(env, seed=args.seed_base + i)
             returns.append(float(record.raw_return))
             lengths.append(record.length)
             log(f"{arm} game {i}: {returns[-1]:.0f} in {lengths[-1]} steps")
@@ -153,7 +160,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     set_threads(args.threads)
     previous: dict[str, Any] = {}
     if args.out.is_file():
-        previous = json.loads(args.out.read_text()).get("arms", {})
+        saved = json.loads(args.out.read_text())
+        if saved.get("seed_base", SEED_BASE) != args.seed_base:
+            raise SystemExit(f"{args.out} holds games of another --seed-base: pick another --out")
+        previous = saved.get("arms", {})
     arms = {k: v for k, v in previous.items() if k not in args.arm_list}
     for arm in args.arm_list:
         log(f"arm {arm}: {args.games} games")
@@ -163,7 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     result = {
         "benchmark": "videopinball_arms",
         "env_id": ENV_ID,
-        "seed_base": SEED_BASE,
+        "seed_base": args.seed_base,
         "machine": machine_info(args.threads),
         "arms": arms,
         "welch": tests,
