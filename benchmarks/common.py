@@ -25,7 +25,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
+    from hybrid_agent.config import Settings
     from hybrid_agent.executor import DQNConfig
+    from hybrid_agent.store import Store
+    from hybrid_agent.training.spec import JobSpec
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -247,3 +250,27 @@ def run_child(module: str, args: Sequence[str]) -> dict[str, Any]:
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited with {proc.returncode}")
     return last_json_line(proc.stdout)
+
+
+def run_job_here(store: Store, settings: Settings, spec: JobSpec) -> tuple[str, Path, float]:
+    """Run ``spec`` as a real job (store, worker, checkpoints) in this process, to the end.
+
+    Returns (job id, the registered model's directory, seconds); raises RuntimeError when the
+    job does not complete with a model.
+    """
+    from hybrid_agent.store import ModelRegistry
+    from hybrid_agent.store.jobs import JobRepository
+    from hybrid_agent.training.worker import run_job
+
+    repo = JobRepository(store)
+    job_id = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json")).id
+    attempt = repo.claim(job_id)
+    assert attempt is not None
+    start = time.perf_counter()
+    outcome = run_job(store, settings, job_id, attempt)
+    seconds = time.perf_counter() - start
+    job = repo.get(job_id)
+    model = ModelRegistry(store).get(job.model_name) if job and job.model_name else None
+    if outcome != "completed" or model is None:
+        raise RuntimeError(f"job {job_id} ended {outcome}: {job.error if job else 'vanished'}")
+    return job_id, Path(model.path), seconds

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +27,7 @@ from benchmarks.common import (
     log,
     machine_info,
     print_table,
+    run_job_here,
     set_threads,
 )
 
@@ -57,14 +57,11 @@ EVAL_SEED = 50_000
 def run_arm(arm: str, seed: int, steps: int, eval_episodes: int, root: Path) -> dict[str, Any]:
     from hybrid_agent.config import get_settings
     from hybrid_agent.executor.dqn import DQN
-    from hybrid_agent.store import ModelRegistry, open_store
-    from hybrid_agent.store.jobs import JobRepository
+    from hybrid_agent.store import open_store
     from hybrid_agent.training.spec import JobSpec
-    from hybrid_agent.training.worker import run_job
 
     settings = get_settings(data_dir=root / f"{arm}-{seed}", torch_threads=1)
     store = open_store(settings)
-    repo = JobRepository(store)
     spec = JobSpec.model_validate(
         {
             **ARMS[arm],
@@ -77,18 +74,11 @@ def run_arm(arm: str, seed: int, steps: int, eval_episodes: int, root: Path) -> 
             "model_name": f"{arm}-{seed}",
         }
     )
-    job_id = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json")).id
-    attempt = repo.claim(job_id)
-    assert attempt is not None
-    t0 = time.perf_counter()
-    outcome = run_job(store, settings, job_id, attempt)
-    seconds = time.perf_counter() - t0
-    job = repo.get(job_id)
-    if outcome != "completed" or job is None or job.model_name is None:
-        raise RuntimeError(f"{arm} seed {seed}: job ended {outcome}: {job.error if job else ''}")
-    model = ModelRegistry(store).get(job.model_name)
-    assert model is not None
-    dqn = DQN.load(model.path)
+    try:
+        _, model, seconds = run_job_here(store, settings, spec)
+    except RuntimeError as e:
+        raise RuntimeError(f"{arm} seed {seed}: {e}") from None
+    dqn = DQN.load(model)
     returns = dqn.evaluate(eval_episodes, epsilon=0.0, seed=EVAL_SEED)
     dqn.close()
     store.close()

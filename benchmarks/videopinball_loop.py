@@ -35,6 +35,7 @@ from benchmarks.common import (
     machine_info,
     positive_int,
     print_table,
+    run_job_here,
     set_threads,
 )
 from benchmarks.stats import welch
@@ -61,15 +62,14 @@ def run_loop_job(args: argparse.Namespace) -> tuple[Path, Path, dict[str, Any], 
     """The curriculum job; returns (its model, its first-stage checkpoint, the stage analysis
     record, seconds)."""
     from hybrid_agent.config import get_settings
-    from hybrid_agent.store import ModelRegistry, open_store
+    from hybrid_agent.store import open_store
     from hybrid_agent.store.jobs import JobRepository
     from hybrid_agent.training.spec import JobSpec
-    from hybrid_agent.training.worker import job_dir, run_job
+    from hybrid_agent.training.worker import job_dir
 
     n = args.stage_steps
     settings = get_settings(data_dir=args.out / "data", torch_threads=args.threads)
     store = open_store(settings)
-    repo = JobRepository(store)
     config = {} if args.learning_starts is None else {"learning_starts": args.learning_starts}
     spec = JobSpec.model_validate(
         {
@@ -91,23 +91,14 @@ def run_loop_job(args: argparse.Namespace) -> tuple[Path, Path, dict[str, Any], 
             "model_name": "videopinball-loop",
         }
     )
-    job_id = repo.create(kind=spec.kind, spec=spec.model_dump(mode="json")).id
-    attempt = repo.claim(job_id)
-    assert attempt is not None
-    start = time.perf_counter()
-    outcome = run_job(store, settings, job_id, attempt)
-    seconds = time.perf_counter() - start
-    job = repo.get(job_id)
-    if outcome != "completed" or job is None or job.model_name is None:
-        raise SystemExit(f"loop job ended {outcome}: {job.error if job else 'job vanished'}")
-    model = ModelRegistry(store).get(job.model_name)
-    assert model is not None
-    analyses = [e.data for e in repo.events(job_id, types=["stage_analysis"])]
+    job_id, model, seconds = run_job_here(store, settings, spec)
+    events = JobRepository(store).events(job_id, types=["stage_analysis"])
+    analyses = [e.data for e in events]
     store.close()
     first = sorted(job_dir(settings, job_id).glob(f"checkpoints/attempt_*/step-{n:010d}"))
     if not analyses or not first:
         raise SystemExit("loop job: no stage analysis or no first-stage checkpoint recorded")
-    return Path(model.path), first[0], analyses[0], seconds
+    return model, first[0], analyses[0], seconds
 
 
 def run_control(args: argparse.Namespace, checkpoint: Path) -> tuple[Path, float]:
