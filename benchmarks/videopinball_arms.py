@@ -11,7 +11,11 @@ reset with seed 1,000,000 + *i*, raw game score:
 - ``planner_only``: the rules planner's strategies over an *untrained* executor (the preset's
   network at its seeded initialisation), epsilon 0.05;
 - ``executor``: the trained executor (``--model``) alone, epsilon 0.05;
-- ``hierarchical``: the same trained executor with the rules planner, epsilon 0.05.
+- ``hierarchical``: the same trained executor with the rules planner, epsilon 0.05, the planner
+  told what the model's ``guided_by`` says (as the service does): for an executor trained under
+  the rules, they come as tie-breakers;
+- ``hierarchical_orders``: as ``hierarchical``, but the planner is not told, so its rules come
+  at full strength (+1 biases, random launch) even where the executor learned them.
 
 Agent arms run through ``HybridAgent.run_episode`` (the service's own loop, planner in ``sync``
 mode every ``--every-n`` steps, rules evaluated at every step on the describer's features).
@@ -45,7 +49,8 @@ from benchmarks.stats import welch
 
 ENV_ID = "ALE/VideoPinball-v5"
 SEED_BASE = 1_000_000
-ARMS = ("random", "planner_only", "executor", "hierarchical")
+ARMS = ("random", "planner_only", "executor", "hierarchical", "hierarchical_orders")
+PLANNED = ("planner_only", "hierarchical", "hierarchical_orders")
 DEFAULT_MODEL = REPO_ROOT / "hybrid_agent" / "assets" / "models" / "videopinball-dqn"
 DEFAULT_OUT = REPO_ROOT / "benchmarks" / "results" / "videopinball_arms.json"
 
@@ -92,6 +97,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
 
     start = time.perf_counter()
     model: str | None = None
+    told: str | None = None  # the executor_guided_by the planner is told
     if arm == "random":
         env = make_env(ENV_ID, seed=args.seed_base)
         returns, lengths = play_episodes(
@@ -105,14 +111,16 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         else:
             dqn = DQN.load(args.model)
             model = str(args.model)
+            told = dqn.guided_by if arm == "hierarchical" else None
         # The model's space overrides (nudge=0) shape the env it plays, as the service does.
         env = make_env(ENV_ID, seed=args.seed_base, **dqn.env_overrides)
         agent = HybridAgent(
             executor=dqn.executor,
             env_id=ENV_ID,
-            planner=RulesPlanner() if arm in ("planner_only", "hierarchical") else None,
+            planner=RulesPlanner() if arm in PLANNED else None,
             cadence=Cadence(every_n=args.every_n, mode="sync"),
             explore=args.epsilon,
+            executor_guided_by=told,
         )
         returns, lengths = [], []
         for i in range(args.games):
@@ -127,7 +135,8 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         "model": model,
         "games": args.games,
         "epsilon": None if arm == "random" else args.epsilon,
-        "every_n": args.every_n if arm in ("planner_only", "hierarchical") else None,
+        "every_n": args.every_n if arm in PLANNED else None,
+        "executor_guided_by": told,
         **{k: v for k, v in describe(returns).items() if k != "n"},
         "mean_length": sum(lengths) / len(lengths),
         "wall_s": round(time.perf_counter() - start, 1),

@@ -95,7 +95,10 @@ class HybridAgent:
     ``env_id`` the describer (default :func:`~hybrid_agent.envs.describer_for`), ``cadence``
     when the planner is asked. ``planner=None``: the executor acts alone, recorded as planner
     ``"none"``. ``explore`` is epsilon when the strategy sets none; ``on_call`` hears every
-    planner call.
+    planner call. ``executor_guided_by`` names the planner whose rules the executor was trained
+    under (a checkpoint's ``guided_by``); the planner is told in every request's context. A
+    training run leaves it None: while the executor learns, the rules must teach at full
+    strength.
     """
 
     def __init__(
@@ -109,6 +112,7 @@ class HybridAgent:
         fallback: Planner | None = None,
         explore: float | None = None,
         on_call: Callable[[PlannerCall], None] | None = None,
+        executor_guided_by: str | None = None,
     ) -> None:
         self.executor = executor
         self.env_id = env_id
@@ -118,6 +122,7 @@ class HybridAgent:
         self.fallback = fallback
         self.explore = explore
         self.on_call = on_call
+        self.executor_guided_by = executor_guided_by
 
     @property
     def action_names(self) -> list[str]:
@@ -137,6 +142,7 @@ class HybridAgent:
             measure=measure,
             keep=keep,
             on_call=self.on_call,
+            executor_guided_by=self.executor_guided_by,
         )
 
     def run_episode(

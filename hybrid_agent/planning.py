@@ -126,6 +126,7 @@ class PlanningLoop:
         measure: Measure = "every_step",
         keep: int | None = None,
         on_call: Callable[[PlannerCall], None] | None = None,
+        executor_guided_by: str | None = None,
     ) -> None:
         self.planner = planner
         self.env_id = env_id
@@ -137,6 +138,7 @@ class PlanningLoop:
         self.measure: Measure = measure
         self.keep = keep
         self.on_call = on_call
+        self.executor_guided_by = executor_guided_by  # told to the planner with every request
         # Strategies may name only these features (None: this env's are unknown).
         self.feature_names = describer.feature_names if describer is not None else None
         self._known = frozenset(self.feature_names or ())
@@ -331,6 +333,7 @@ class PlanningLoop:
             action_names=self.action_names,
             skills=self.skills,
             current=self._current,
+            executor_guided_by=self.executor_guided_by,
         )
 
     def _request(self, step: int) -> None:

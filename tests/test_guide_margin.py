@@ -20,6 +20,7 @@ from hybrid_agent.contracts import (
     StrategyRule,
 )
 from hybrid_agent.executor import DQN, DQNConfig, Executor, load_config
+from hybrid_agent.executor.checkpoint import read_meta
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.executor.replay import ReplayBuffer
 from hybrid_agent.executor.update import DQNUpdate, guide_margin_loss
@@ -187,3 +188,44 @@ def test_training_with_rules_stores_their_choice_for_the_states_they_held() -> N
     np.testing.assert_array_equal(sample.guides[leaning], right)
     np.testing.assert_array_equal(sample.guides[~leaning], -1)
     assert dqn.update.n_updates > 0
+
+
+class RecordingPush(PushRightWhenLeaning):
+    """Also keeps what each strategy request was told about the executor."""
+
+    def __init__(self) -> None:
+        self.told: list[str | None] = []
+
+    def strategy(self, ctx: PlanningContext) -> Planned[Strategy]:
+        self.told.append(ctx.executor_guided_by)
+        return super().strategy(ctx)
+
+
+def _learn_under(dqn: DQN, planner: RulesPlanner, steps: int) -> None:
+    strategist = PlanningStrategist.for_dqn(dqn, planner, cadence=Cadence(every_n=50, mode="sync"))
+    try:
+        dqn.learn(steps, strategist=strategist)
+    finally:
+        strategist.close()
+
+
+@pytest.mark.parametrize(("margin", "recorded"), [(0.8, "rules"), (0.0, None)])
+def test_a_checkpoint_names_the_planner_whose_rules_its_guide_margin_taught(
+    tmp_path: Path, margin: float, recorded: str | None
+) -> None:
+    config = load_config(
+        {"preset": "cartpole", "learning_starts": 50, "buffer_size": 1_000, "guide_margin": margin}
+    )
+    dqn = DQN(config=config, env_id="CartPole-v1", seed=0)
+    _learn_under(dqn, PushRightWhenLeaning(), 120)
+    dqn.save(tmp_path / "ckpt", include_state=True)
+    dqn.close()
+    assert read_meta(tmp_path / "ckpt").guided_by == recorded
+    resumed = DQN.load(tmp_path / "ckpt", resume=True)
+    assert resumed.guided_by == recorded
+    # Training on under the rules: the planner is never told the executor knows them, or the
+    # rules would stop teaching (a tie-breaker's label is mostly the executor's own choice).
+    planner = RecordingPush()
+    _learn_under(resumed, planner, 120)
+    resumed.close()
+    assert planner.told and set(planner.told) == {None}

@@ -27,6 +27,8 @@ from hybrid_agent.planner.rules import (
     PINBALL_MID_X,
     PINBALL_NUDGES,
     PINBALL_REST,
+    PINBALL_TIEBREAK_BIAS,
+    PINBALL_TIEBREAK_LAUNCH_EPSILON,
 )
 
 PINBALL = "ALE/VideoPinball-v5"
@@ -52,8 +54,14 @@ class NudgeQ(TiedQ):
         return q
 
 
-def strategy_for(features: dict[str, float], event: str = "periodic"):  # type: ignore[no-untyped-def]
-    ctx = PlanningContext(env_id=PINBALL, event=event, features=features, action_names=NAMES)  # type: ignore[arg-type]
+def strategy_for(features: dict[str, float], event: str = "periodic", guided_by: str | None = None):  # type: ignore[no-untyped-def]
+    ctx = PlanningContext(
+        env_id=PINBALL,
+        event=event,  # type: ignore[arg-type]
+        features=features,
+        action_names=NAMES,
+        executor_guided_by=guided_by,
+    )
     strategy = RulesPlanner().strategy(ctx).value
     assert strategy_problems(strategy, ctx) == []
     return strategy
@@ -75,6 +83,44 @@ def test_the_strategy_never_allows_a_nudge_and_names_only_real_features() -> Non
     obs = np.zeros((4, 84, 84), np.uint8)
     high = {**features, "ball_x": 80.0, "ball_y": 60.0}
     assert NAMES[executor.act(obs, strategy_for(high), features=high).action] != "LEFTFIRE"
+
+
+def test_for_an_executor_that_learned_them_the_rules_only_break_near_ties() -> None:
+    features = dict.fromkeys(describer_for(PINBALL).feature_names, 0.0)
+    orders = strategy_for(features)
+    for other in (None, "llm"):  # learned under no planner, or another one's rules: orders
+        assert strategy_for(features, guided_by=other) == orders
+    ties = strategy_for(features, guided_by="rules")
+    assert ties.allowed_actions == orders.allowed_actions  # never nudge, either way
+    assert [r.when for r in ties.rules] == [r.when for r in orders.rules]
+    assert [r.allowed_actions for r in ties.rules] == [r.allowed_actions for r in orders.rules]
+    for tie, order in zip(ties.rules, orders.rules, strict=True):
+        # The launch rule's random actions drop to a few; no other rule has any.
+        assert tie.epsilon == (PINBALL_TIEBREAK_LAUNCH_EPSILON if order.epsilon else None)
+        scaled = {a: PINBALL_TIEBREAK_BIAS * b for a, b in (order.action_bias or {}).items()}
+        assert (tie.action_bias or {}) == scaled
+    assert any(r.epsilon for r in orders.rules) and any(r.action_bias for r in ties.rules)
+    # What that means on Q-values: the rule's action wins a near-tie and loses a clear choice.
+    low_left = {**features, "ball_x": PINBALL_MID_X - 20, "ball_y": PINBALL_FLIP_Y + 10}
+    obs = np.zeros((4, 84, 84), np.uint8)
+
+    class Prefers(TiedQ):
+        def __init__(self, gap: float) -> None:
+            super().__init__()
+            self.gap = gap
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            q = torch.zeros(obs.shape[0], self.n_actions)
+            q[:, NAMES.index("NOOP")] = self.gap  # NOOP ahead of LEFT by `gap` of a range of 1
+            q[:, NAMES.index("DOWN")] = -1.0 + self.gap
+            return q
+
+    for gap, wanted in ((0.05, "LEFT"), (0.5, "NOOP")):
+        executor = Executor(networks={"default": Prefers(gap)}, action_names=NAMES, seed=0)
+        chosen = executor.act(obs, strategy_for(low_left, guided_by="rules"), features=low_left)
+        assert NAMES[chosen.action] == wanted, gap
+        forced = executor.act(obs, strategy_for(low_left), features=low_left)
+        assert NAMES[forced.action] == "LEFT", gap  # orders win whatever the gap
 
 
 def test_the_planner_and_the_env_name_the_same_nudges() -> None:

@@ -11,6 +11,7 @@ from server_fixture import LiveServer, run_server, server_settings_for
 from hybrid_agent.contracts.checkpoint import MODEL_FILE
 from hybrid_agent.executor import load_executor
 from hybrid_agent.executor.checkpoint import read_meta
+from hybrid_agent.planner.rules import PINBALL_TIEBREAK_BIAS
 from hybrid_agent.store.models_registry import SHIPPED_MODELS_DIR
 
 MODEL = SHIPPED_MODELS_DIR / "videopinball-dqn"
@@ -24,6 +25,7 @@ def test_shipped_model_is_small_loads_and_says_where_it_came_from() -> None:
     assert meta.env_overrides.get("nudge") == 0  # trained without the nudge actions
     assert "UPFIRE" not in meta.action_names and "LEFT" in meta.action_names
     assert {"command", "checkpoint", "machine"} <= set(meta.lineage)
+    assert meta.guided_by == "rules"  # trained under the rules planner with the guide margin
     for arm in ("random", "planner_only", "executor", "hierarchical"):
         assert f"arms.{arm}.mean" in meta.metrics
     executor, loaded = load_executor(MODEL)
@@ -71,4 +73,9 @@ def test_video_pinball_plays_with_the_trained_executor_by_default(
         assert e["planner"]["kind"] == "none" and strategies == []
     else:
         assert strategies and strategies[0]["strategy"]["rules"]
+        # The planner was told the executor learned its rules: they come as tie-breakers.
+        biases = [
+            b for r in strategies[0]["strategy"]["rules"] for b in (r["action_bias"] or {}).values()
+        ]
+        assert biases and set(biases) == {PINBALL_TIEBREAK_BIAS}
         assert e["raw_return"] > 0  # the launch rule launched the ball and the table scored

@@ -34,6 +34,14 @@ class PlanningContext(Input):
     action_names: list[str]
     skills: list[str] = Field(default_factory=list)
     current: Strategy | None = None
+    executor_guided_by: str | None = Field(
+        None,
+        max_length=64,
+        description="The planner whose strategies the executor was trained under, with the "
+        "guide margin teaching it their actions (`rules`, `llm`); None: trained without one, "
+        "untrained, or unknown. An executor that learned a planner's rules already follows "
+        "them, so that planner may send them as tie-breakers (small biases) rather than orders.",
+    )
 
 
 class TaskInfo(Input):

@@ -75,6 +75,12 @@ class CheckpointMeta(BaseModel):
     metrics: dict[str, float] = Field(default_factory=dict, max_length=256)
     reward_spec: RewardSpec | None = None
     env_overrides: dict[str, bool | int | float | str] = Field(default_factory=dict)
+    guided_by: str | None = Field(
+        None,
+        max_length=64,
+        description="The planner (`Planner.name`) whose strategy rules the guide margin taught "
+        "this executor; planners are told (`PlanningContext.executor_guided_by`).",
+    )
     lineage: dict[str, Annotated[str, Field(max_length=1000)]] = Field(
         default_factory=dict,
         max_length=32,
@@ -103,6 +109,7 @@ def make_meta(
     metrics: Mapping[str, float] | None = None,
     reward_spec: RewardSpec | None = None,
     env_overrides: Mapping[str, Any] | None = None,
+    guided_by: str | None = None,
 ) -> CheckpointMeta:
     return CheckpointMeta(
         format_version=FORMAT_VERSION,
@@ -115,6 +122,7 @@ def make_meta(
         metrics=dict(metrics or {}),
         reward_spec=reward_spec,
         env_overrides=dict(env_overrides or {}),
+        guided_by=guided_by,
         created_at=datetime.now(UTC).isoformat(timespec="seconds"),
         hybrid_agent_version=__version__,
     )

@@ -128,6 +128,9 @@ class DQN:
         self.episodes = 0
         self.exploration_steps: int | None = None  # resolved by the first learn()
         self.epsilon_floor: float | None = None
+        # The planner whose rules the guide margin taught this network (saved as the
+        # checkpoint's `guided_by`); set by the first `learn` that brings a strategist.
+        self.guided_by: str | None = None
         self.last_eval_returns: list[float] | None = None
         self._obs: np.ndarray | None = None
         self._episode = [0.0, 0.0, 0]  # raw return, shaped return, length of the running one
@@ -160,6 +163,8 @@ class DQN:
         """
         if total_steps < 0:
             raise ValueError(f"total_steps: must be >= 0, got {total_steps}")
+        if strategist is not None and self.config.guide_margin > 0 and total_steps > 0:
+            self.guided_by = strategist.planner_name
         if self.exploration_steps is None:
             self.exploration_steps = self.config.exploration_horizon(total_steps)
         exploration = self._exploration()
@@ -402,6 +407,7 @@ class DQN:
             metrics={k: v for k, v in metrics.items() if v is not None},
             reward_spec=self.reward_spec or RewardSpec(),
             env_overrides=self.env_overrides,
+            guided_by=self.guided_by,
         )
         return write_checkpoint(
             path, meta, self.q_net, self._write_state if include_state else lambda _: None
@@ -465,6 +471,7 @@ class DQN:
         load_weights(dqn.q_net, load_tensors(path / MODEL_FILE), path / MODEL_FILE)
         dqn.update.target.load_state_dict(dqn.q_net.state_dict())
         dqn.num_timesteps = meta.steps_trained
+        dqn.guided_by = meta.guided_by
         if state is not None:
             dqn._restore(path, state, meta.env_overrides, meta.reward_spec)
         return dqn

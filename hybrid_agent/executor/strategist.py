@@ -26,6 +26,11 @@ class Strategist(Protocol):
     `learn` call (a job learns in chunks), so its owner, not `learn`, releases it.
     """
 
+    @property
+    def planner_name(self) -> str:
+        """The planner whose strategies this gives (`Planner.name`: `rules`, `llm`); a DQN
+        trained under them with the guide margin records it as its checkpoint's `guided_by`."""
+
     def episode_start(
         self, env: gym.Env[Any, Any], obs: np.ndarray, info: Mapping[str, Any]
     ) -> None:

@@ -47,7 +47,9 @@ is added to the executor's Q-values scaled by their spread, so 1.0 is a strong p
 - skill: one of data.skills to act with, or null for the default executor.
 - horizon: how many steps the strategy is meant for.
 - rationale: one short sentence.
-Prefer no bias over a guess; the executor is usually right about single steps."""
+Prefer no bias over a guess; the executor is usually right about single steps. When \
+data.executor_guided_by is set, the executor was trained under that planner's rules and already \
+follows them: send such rules with small biases (about 0.1) that only break near-ties."""
 
 _REWARD = """\
 Task: design reward shaping for training on this environment, as a sum of terms.

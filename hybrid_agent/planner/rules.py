@@ -63,6 +63,18 @@ PINBALL_FLIP_Y = 160.0
 # (NOOP) so the flip rules below meet it with a real stroke.
 PINBALL_READY_Y = 120.0
 PINBALL_RULE_FEATURES = ("ball_x", "ball_y", "ball_vy", "ball_on_plunger")
+# An executor trained under these rules (its guide margin taught it their actions;
+# PlanningContext.executor_guided_by == "rules") already follows them where it learned to, and
+# where it departs from them its own values were usually right: overriding it cut the shipped
+# model's score on validation games (seeds 2,000,000+i: 30,629 with the rules' +1 biases and the
+# launch rule's random actions, 85,277 with biases of 0.1 and none; 10 games each,
+# benchmarks/RESULTS.md). So for it the rules only break near-ties: a bias of 0.1 moves an action
+# within a tenth of the Q-range of the best (see Strategy.action_bias), and the launch rule
+# leaves the choice between DOWN and FIRE mostly to the executor. Not wholly: a greedy one may
+# hold one of the two for ever (the shipped model, served with epsilon 0, never launched in 300
+# steps), so the launch keeps the arms' executor epsilon of 0.05 instead of 0.5.
+PINBALL_TIEBREAK_BIAS = 0.1
+PINBALL_TIEBREAK_LAUNCH_EPSILON = 0.05
 
 # MountainCar: phi = weight * position. The goal is on the right, so a rising potential towards
 # it gives a dense signal; being potential-based (Ng et al. 1999) it leaves the optimal policy
@@ -152,11 +164,14 @@ def _pinball_strategy(ctx: PlanningContext) -> Strategy:
     """Launch, then flip on the ball's side when it comes low; never nudge.
 
     One strategy for every event: its rules act at step rate on the describer's features, so
-    asking again every N steps only renews it. Without the features the rules need (a client
-    that sends none) the rules never hold and only the no-nudge mask applies.
+    asking again every N steps only renews it. For an executor trained under these rules the
+    same rules come as tie-breakers (``PINBALL_TIEBREAK_BIAS``). Without the features the rules
+    need (a client that sends none) the rules never hold and only the no-nudge mask applies.
     """
     names = ctx.action_names
     safe = [a for a in names if a not in PINBALL_NUDGES]
+    guided = ctx.executor_guided_by == RulesPlanner.name
+    bias = PINBALL_TIEBREAK_BIAS if guided else 1.0
     rules: list[StrategyRule] = []
     has_features = not ctx.features or _known(PINBALL_RULE_FEATURES, ctx.features)
     if has_features and _known(["DOWN", "FIRE"], names):
@@ -166,7 +181,7 @@ def _pinball_strategy(ctx: PlanningContext) -> Strategy:
             StrategyRule(
                 when=[Condition(feature="ball_on_plunger", op="==", value=1.0)],
                 allowed_actions=["DOWN", "FIRE"],
-                epsilon=0.5,
+                epsilon=PINBALL_TIEBREAK_LAUNCH_EPSILON if guided else 0.5,
                 rationale="Ball on the plunger: pull (DOWN) and release (FIRE).",
             )
         )
@@ -179,7 +194,7 @@ def _pinball_strategy(ctx: PlanningContext) -> Strategy:
                     Condition(feature="ball_y", op=">=", value=PINBALL_FLIP_Y),
                     Condition(feature="ball_x", op=op, value=PINBALL_MID_X),
                 ],
-                action_bias={side: 1.0},
+                action_bias={side: bias},
                 rationale=f"Ball low on the {side.lower()}: raise the {side.lower()} flipper.",
             )
         )
@@ -190,7 +205,7 @@ def _pinball_strategy(ctx: PlanningContext) -> Strategy:
                     Condition(feature="ball_y", op=">=", value=PINBALL_READY_Y),
                     Condition(feature="ball_vy", op=">", value=0.0),
                 ],
-                action_bias={"NOOP": 1.0},
+                action_bias={"NOOP": bias},
                 rationale="Ball falling towards the flippers: lower them, ready to strike.",
             )
         )
@@ -199,7 +214,8 @@ def _pinball_strategy(ctx: PlanningContext) -> Strategy:
         rules=rules,
         horizon=DEFAULT_HORIZON,
         rationale="Launch from the plunger, flip on the ball's side when it is low; "
-        "never nudge (held nudges tilt the table).",
+        "never nudge (held nudges tilt the table)."
+        + (" The executor learned these rules: they only break near-ties." if guided else ""),
     )
 
 

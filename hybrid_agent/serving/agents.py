@@ -43,6 +43,7 @@ def served_agent(
         cadence=served_cadence(options, settings.planner),
         explore=explore,
         on_call=on_call,
+        executor_guided_by=model.guided_by,
     )
 
 

@@ -65,6 +65,7 @@ class ResolvedModel:
     # The env overrides the model was trained under that change the env's spaces (e.g. the
     # Video Pinball executor without nudge actions): episodes and sessions build their env so.
     env_overrides: dict[str, Any] = field(default_factory=dict)
+    guided_by: str | None = None  # the planner whose rules trained it (CheckpointMeta.guided_by)
 
     def executor(self, *, seed: int) -> Executor:
         return Executor(networks=self.networks, action_names=self.action_names, seed=seed)
@@ -77,6 +78,7 @@ class _Loaded:
     obs_shape: tuple[int, ...]
     obs_dtype: np.dtype[Any]
     env_overrides: dict[str, Any] = field(default_factory=dict)
+    guided_by: str | None = None
 
 
 class ExecutorCache:
@@ -156,6 +158,7 @@ class ExecutorCache:
             obs_dtype=base.obs_dtype,
             untrained=False,
             env_overrides=base.env_overrides,
+            guided_by=base.guided_by,
         )
 
     def _try_load(self, row: ModelRow) -> _Loaded | None:
@@ -187,6 +190,7 @@ class ExecutorCache:
                     env_overrides={
                         k: v for k, v in meta.env_overrides.items() if k in SPACE_OVERRIDES
                     },
+                    guided_by=meta.guided_by,
                 )
                 self._loaded[key] = loaded
             return loaded

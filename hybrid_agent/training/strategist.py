@@ -58,6 +58,11 @@ class PlanningStrategist:
         )
         return cls(agent)
 
+    @property
+    def planner_name(self) -> str:
+        planner = self.agent.planner
+        return planner.name if planner is not None else "none"
+
     def episode_start(
         self, env: gym.Env[Any, Any], obs: np.ndarray, info: Mapping[str, Any]
     ) -> None:
