@@ -1,7 +1,11 @@
-"""Welch's unequal-variance t-test, self-contained (no SciPy in the project's dependencies).
+"""Two-sample tests, self-contained (no SciPy in the project's dependencies).
 
-The two-sided p-value is ``I_{df/(df+t^2)}(df/2, 1/2)``, the regularized incomplete beta
-function, evaluated with the continued fraction of Numerical Recipes (Lentz's method).
+- :func:`welch`: Welch's unequal-variance t-test of the means. Its two-sided p-value is
+  ``I_{df/(df+t^2)}(df/2, 1/2)``, the regularized incomplete beta function, evaluated with the
+  continued fraction of Numerical Recipes (Lentz's method).
+- :func:`mann_whitney`: the rank-sum test, for scores with heavy tails (a Video Pinball arm's
+  mean can rest on one long game; ranks cannot), normal approximation with tie correction and
+  continuity correction, as ``scipy.stats.mannwhitneyu(method="asymptotic")``.
 """
 
 from __future__ import annotations
@@ -68,3 +72,40 @@ def welch(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
     df = se2**2 / ((va / na) ** 2 / (na - 1) + (vb / nb) ** 2 / (nb - 1))
     p = betainc(df / 2.0, 0.5, df / (df + t * t))
     return t, df, p
+
+
+def _ranks(values: Sequence[float]) -> list[float]:
+    """1-based ranks, ties sharing their mean rank."""
+    order = sorted(range(len(values)), key=lambda i: values[i])
+    ranks = [0.0] * len(values)
+    i = 0
+    while i < len(order):
+        j = i
+        while j + 1 < len(order) and values[order[j + 1]] == values[order[i]]:
+            j += 1
+        for k in range(i, j + 1):
+            ranks[order[k]] = (i + j) / 2.0 + 1.0
+        i = j + 1
+    return ranks
+
+
+def mann_whitney(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
+    """(U of ``a``, two-sided p) of the Mann-Whitney test that one sample tends to exceed the
+    other. Normal approximation: fine from about 8 values a side (the arms play 10-30)."""
+    na, nb = len(a), len(b)
+    if na < 1 or nb < 1:
+        raise ValueError("mann_whitney: each sample needs at least 1 value")
+    pooled = [*a, *b]
+    ranks = _ranks(pooled)
+    u = sum(ranks[:na]) - na * (na + 1) / 2.0
+    n = na + nb
+    counts: dict[float, int] = {}
+    for x in pooled:
+        counts[x] = counts.get(x, 0) + 1
+    ties = sum(c**3 - c for c in counts.values())
+    var = na * nb / 12.0 * ((n + 1) - ties / (n * (n - 1))) if n > 1 else 0.0
+    mean = na * nb / 2.0
+    if var <= 0.0:
+        return u, 1.0
+    z = (abs(u - mean) - 0.5) / math.sqrt(var)
+    return u, min(1.0, math.erfc(max(z, 0.0) / math.sqrt(2.0)))

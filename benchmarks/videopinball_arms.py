@@ -19,7 +19,8 @@ reset with seed 1,000,000 + *i*, raw game score:
 
 Agent arms run through ``HybridAgent.run_episode`` (the service's own loop, planner in ``sync``
 mode every ``--every-n`` steps, rules evaluated at every step on the describer's features).
-Prints a table of mean / median / std per arm and the Welch p-values between arms, then one
+Prints a table of mean / median / std per arm and the p-values between arms (Welch's, of the
+means, and Mann-Whitney's rank-sum, which one long game cannot carry), then one
 JSON line. ``--out`` keeps every game's score; arms already in that file and not asked for
 again are kept, so arms can be measured in separate runs and compared in one table.
 """
@@ -45,7 +46,7 @@ from benchmarks.common import (
     print_table,
     set_threads,
 )
-from benchmarks.stats import welch
+from benchmarks.stats import mann_whitney, welch
 
 ENV_ID = "ALE/VideoPinball-v5"
 SEED_BASE = 1_000_000
@@ -146,7 +147,9 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def comparisons(arms: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """Welch's test between every pair of measured arms, in ``ARMS`` order."""
+    """Welch's test and the rank-sum test between every pair of measured arms, in ``ARMS``
+    order (``p``: Welch's, of the means; ``p_rank``: Mann-Whitney's, which one long game cannot
+    carry)."""
     present = [a for a in ARMS if a in arms and len(arms[a]["returns"]) >= 2]
     out = []
     for a, b in combinations(present, 2):
@@ -159,6 +162,7 @@ def comparisons(arms: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
                 "t": t,
                 "df": df,
                 "p": p,
+                "p_rank": mann_whitney(arms[b]["returns"], arms[a]["returns"])[1],
             }
         )
     return out
@@ -210,10 +214,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows,
     )
     print_table(
-        "Welch's t-test (two-sided)",
-        ["a", "b", "mean b - a", "t", "p"],
+        "Welch's t-test and Mann-Whitney's rank-sum test (two-sided)",
+        ["a", "b", "mean b - a", "t", "p", "p (ranks)"],
         [
-            [c["a"], c["b"], f"{c['mean_b_minus_a']:,.0f}", f"{c['t']:.2f}", f"{c['p']:.2g}"]
+            [
+                c["a"],
+                c["b"],
+                f"{c['mean_b_minus_a']:,.0f}",
+                f"{c['t']:.2f}",
+                f"{c['p']:.2g}",
+                f"{c['p_rank']:.2g}",
+            ]
             for c in tests
         ],
     )
