@@ -28,6 +28,8 @@ PROBLEM = "application/problem+json"
 def server(tmp_path_factory: pytest.TempPathFactory, database: Databases) -> Iterator[LiveServer]:
     settings = server_settings_for(tmp_path_factory.mktemp("sessions"))
     write_random_checkpoint(settings.models_dir / "cp-test", "CartPole-v1", seed=7)
+    # An executor that never learned the rules (no `guided_by`): they come at full strength.
+    write_random_checkpoint(settings.models_dir / "vp-random", "ALE/VideoPinball-v5", seed=7)
     with run_server(settings) as live:
         yield live
 
@@ -180,6 +182,27 @@ def test_server_env_session_steps_until_done(server: LiveServer) -> None:
     assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == "body.action"
 
 
+def test_a_model_that_learned_the_rules_gets_them_as_tie_breakers(server: LiveServer) -> None:
+    """The shipped Video Pinball model says `guided_by: rules`: the planner is told, and its
+    flipper rule only moves LEFT within a tenth of the Q-range of the executor's best."""
+    from hybrid_agent.planner.rules import PINBALL_TIEBREAK_BIAS
+
+    c = server.client
+    s = open_session(c, env_id="ALE/VideoPinball-v5", planner={"kind": "rules", "mode": "sync"})
+    assert s["model"] == "videopinball-dqn"
+    obs = np.zeros((4, 84, 84), dtype=np.uint8).tolist()
+    low_left = {**PINBALL_BASE, "ball_y": 175.0}
+    d = c.post(s["links"]["act"], json={"observation": obs, "features": low_left}).json()
+    rule = d["strategy"]["rules"][1]  # launch, left flipper, right flipper, flippers down
+    assert rule["action_bias"] == {"LEFT": PINBALL_TIEBREAK_BIAS}
+    assert d["explored"] is False
+    q = np.asarray(d["q_values"])
+    spread = q.max() - q.min() + 1e-6 * (1 + abs(q.max()))  # Strategy.action_bias's formula
+    directed = q.copy()
+    directed[s["action_names"].index("LEFT")] += PINBALL_TIEBREAK_BIAS * spread
+    assert d["action"] == int(directed.argmax())
+
+
 def test_planner_strategy_in_force_in_a_server_env(server: LiveServer) -> None:
     c = server.client
     s = open_session(
@@ -199,20 +222,28 @@ def test_planner_strategy_in_force_in_a_server_env(server: LiveServer) -> None:
         # (a trained executor may launch the ball within a few steps; then the rule lets go)
 
 
+PINBALL_BASE = {
+    "ball_x": 40.0,
+    "ball_y": 60.0,
+    "ball_vx": 0.0,
+    "ball_vy": 3.0,
+    "ball_on_plunger": 0.0,
+    "tilted": 0.0,
+    "lives": 3.0,
+}
+
+
 def test_client_sent_features_drive_the_rules(server: LiveServer) -> None:
     """A client-side Atari env has no emulator here: the caller's features feed the rules."""
     c = server.client
-    s = open_session(c, env_id="ALE/VideoPinball-v5", planner={"kind": "rules", "mode": "sync"})
+    s = open_session(
+        c,
+        env_id="ALE/VideoPinball-v5",
+        model="vp-random",
+        planner={"kind": "rules", "mode": "sync"},
+    )
     obs = np.zeros((4, 84, 84), dtype=np.uint8).tolist()
-    base = {
-        "ball_x": 40.0,
-        "ball_y": 60.0,
-        "ball_vx": 0.0,
-        "ball_vy": 3.0,
-        "ball_on_plunger": 0.0,
-        "tilted": 0.0,
-        "lives": 3.0,
-    }
+    base = PINBALL_BASE
     low_left = {**base, "ball_y": 175.0}
     low_right = {**base, "ball_x": 120.0, "ball_y": 175.0}
     plunger = {**base, "ball_x": 149.0, "ball_y": 132.0, "ball_on_plunger": 1.0}
