@@ -129,7 +129,7 @@ class DQN:
         self.exploration_steps: int | None = None  # resolved by the first learn()
         self.epsilon_floor: float | None = None
         # The planner whose rules the guide margin taught this network (saved as the
-        # checkpoint's `guided_by`); set by the first `learn` that brings a strategist.
+        # checkpoint's `guided_by`); set by each `learn` with a strategist and the margin on.
         self.guided_by: str | None = None
         self.last_eval_returns: list[float] | None = None
         self._obs: np.ndarray | None = None
