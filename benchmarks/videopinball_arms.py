@@ -65,6 +65,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="trained checkpoint dir")
     p.add_argument("--epsilon", type=float, default=0.05, help="executor exploration")
     p.add_argument("--every-n", type=positive_int, default=100, help="planner cadence")
+    p.add_argument(
+        "--tiebreak-bias",
+        type=float,
+        default=None,
+        help="the rules' bias over an executor that learned them (hierarchical arm only; "
+        "default: the rules planner's own, 0.1); sweep it on validation games (--seed-base)",
+    )
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="results JSON (merged)")
     p.add_argument(
@@ -79,6 +86,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     unknown = sorted(set(args.arm_list) - set(ARMS))
     if unknown:
         p.error(f"--arms: unknown arm(s) {unknown}; choose from {list(ARMS)}")
+    if args.tiebreak_bias is not None and not 0.0 < args.tiebreak_bias <= 1.0:
+        p.error(f"--tiebreak-bias: must be in (0, 1], got {args.tiebreak_bias}")
     return args
 
 
@@ -88,13 +97,20 @@ def _untrained_executor_dqn() -> Any:
     return DQN(config=get_preset("videopinball"), env_id=ENV_ID, seed=0)
 
 
+def _planner(args: argparse.Namespace) -> Any:
+    from hybrid_agent.planner import RulesPlanner
+
+    if args.tiebreak_bias is None:
+        return RulesPlanner()
+    return RulesPlanner(tiebreak_bias=args.tiebreak_bias)
+
+
 def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
     """Scores, lengths and wall time of one arm's games."""
     from hybrid_agent.agent import HybridAgent
     from hybrid_agent.contracts import Cadence
     from hybrid_agent.envs import make_env
     from hybrid_agent.executor import DQN
-    from hybrid_agent.planner import RulesPlanner
 
     start = time.perf_counter()
     model: str | None = None
@@ -118,7 +134,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         agent = HybridAgent(
             executor=dqn.executor,
             env_id=ENV_ID,
-            planner=RulesPlanner() if arm in PLANNED else None,
+            planner=_planner(args) if arm in PLANNED else None,
             cadence=Cadence(every_n=args.every_n, mode="sync"),
             explore=args.epsilon,
             executor_guided_by=told,
@@ -138,6 +154,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         "epsilon": None if arm == "random" else args.epsilon,
         "every_n": args.every_n if arm in PLANNED else None,
         "executor_guided_by": told,
+        "tiebreak_bias": _planner(args).tiebreak_bias if told else None,
         **{k: v for k, v in describe(returns).items() if k != "n"},
         "mean_length": sum(lengths) / len(lengths),
         "wall_s": round(time.perf_counter() - start, 1),

@@ -123,6 +123,25 @@ def test_for_an_executor_that_learned_them_the_rules_only_break_near_ties() -> N
         assert NAMES[forced.action] == "LEFT", gap  # orders win whatever the gap
 
 
+def test_the_tiebreak_bias_is_the_planners_own_setting() -> None:
+    features = dict.fromkeys(describer_for(PINBALL).feature_names, 0.0)
+    ctx = PlanningContext(
+        env_id=PINBALL, features=features, action_names=NAMES, executor_guided_by="rules"
+    )
+    planner = RulesPlanner(tiebreak_bias=0.3)
+
+    def biases(c: PlanningContext) -> set[float]:
+        rules = planner.strategy(c).value.rules
+        return {b for r in rules for b in (r.action_bias or {}).values()}
+
+    assert biases(ctx) == {0.3}
+    # An executor that did not learn the rules still gets them at full strength.
+    assert biases(ctx.model_copy(update={"executor_guided_by": None})) == {1.0}
+    for bad in (0.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="tiebreak_bias must be in"):
+            RulesPlanner(tiebreak_bias=bad)
+
+
 def test_the_planner_and_the_env_name_the_same_nudges() -> None:
     assert PINBALL_NUDGES == PINBALL_NUDGE_ACTIONS
 

@@ -110,9 +110,19 @@ class RulesPlanner:
 
     name = "rules"
 
+    def __init__(self, *, tiebreak_bias: float = PINBALL_TIEBREAK_BIAS) -> None:
+        # Only the Video Pinball rules over an executor that learned them use it; a knob so that
+        # benchmarks/videopinball_arms can sweep it on validation games without patching.
+        if not 0.0 < tiebreak_bias <= 1.0:
+            raise ValueError(
+                f"tiebreak_bias must be in (0, 1], got {tiebreak_bias}: 1 is the full-strength "
+                "rule (the action at least ties the best), smaller only breaks near-ties"
+            )
+        self.tiebreak_bias = tiebreak_bias
+
     def strategy(self, ctx: PlanningContext) -> Planned[Strategy]:
         watch = Stopwatch()
-        value = rules_strategy(ctx)
+        value = rules_strategy(ctx, tiebreak_bias=self.tiebreak_bias)
         return Planned(value, self._call("strategy", watch, ctx.step))
 
     def reward_shaping(self, task: TaskInfo) -> Planned[RewardSpec]:
@@ -141,9 +151,11 @@ class RulesPlanner:
 # --------------------------------------------------------------------------- strategy
 
 
-def rules_strategy(ctx: PlanningContext) -> Strategy:
+def rules_strategy(
+    ctx: PlanningContext, *, tiebreak_bias: float = PINBALL_TIEBREAK_BIAS
+) -> Strategy:
     if game_of(ctx.env_id) == "VideoPinball":
-        return _pinball_strategy(ctx)
+        return _pinball_strategy(ctx, tiebreak_bias)
     if (
         family_of(ctx.env_id) == "atari"
         and ctx.event != "periodic"
@@ -160,18 +172,19 @@ def rules_strategy(ctx: PlanningContext) -> Strategy:
     return Strategy(horizon=DEFAULT_HORIZON, rationale="No rule applies; the executor acts alone.")
 
 
-def _pinball_strategy(ctx: PlanningContext) -> Strategy:
+def _pinball_strategy(ctx: PlanningContext, tiebreak_bias: float) -> Strategy:
     """Launch, then flip on the ball's side when it comes low; never nudge.
 
     One strategy for every event: its rules act at step rate on the describer's features, so
     asking again every N steps only renews it. For an executor trained under these rules the
-    same rules come as tie-breakers (``PINBALL_TIEBREAK_BIAS``). Without the features the rules
+    same rules come as tie-breakers (biases of ``tiebreak_bias``, ``PINBALL_TIEBREAK_BIAS`` unless
+    the planner was built with another). Without the features the rules
     need (a client that sends none) the rules never hold and only the no-nudge mask applies.
     """
     names = ctx.action_names
     safe = [a for a in names if a not in PINBALL_NUDGES]
     guided = ctx.executor_guided_by == RulesPlanner.name
-    bias = PINBALL_TIEBREAK_BIAS if guided else 1.0
+    bias = tiebreak_bias if guided else 1.0
     rules: list[StrategyRule] = []
     has_features = not ctx.features or _known(PINBALL_RULE_FEATURES, ctx.features)
     if has_features and _known(["DOWN", "FIRE"], names):
