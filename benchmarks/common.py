@@ -175,7 +175,10 @@ class TrainClock:
     """Wall time of training alone: time spent inside :meth:`paused` (evaluations) is left out,
     since a better policy plays longer evaluation episodes and should not be charged for it."""
 
-    def __init__(self) -> None:
+    def __init__(self, start_seconds: float = 0.0) -> None:
+        # start_seconds: training time already spent before this process (a resumed run); NaN
+        # when unknown, so the seconds are reported as unknown rather than restarting at 0
+        self.start_seconds = start_seconds
         self.restart()
 
     def restart(self) -> None:
@@ -184,7 +187,7 @@ class TrainClock:
 
     @property
     def seconds(self) -> float:
-        return time.perf_counter() - self._started - self.paused_seconds
+        return self.start_seconds + time.perf_counter() - self._started - self.paused_seconds
 
     @contextmanager
     def paused(self) -> Iterator[None]:

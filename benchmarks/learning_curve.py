@@ -21,6 +21,8 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
+import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -43,6 +45,7 @@ from benchmarks.common import (
 )
 
 ENV_ID = "ALE/VideoPinball-v5"
+CLOCK_FILE = "train_clock.json"  # training seconds at the last checkpoint, for --resume
 EVAL_SEED = 1_000_000  # evaluation games use seeds EVAL_SEED + i, the same at every evaluation
 
 
@@ -102,7 +105,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--resume",
         action="store_true",
-        help="continue a stopped run in --out from its newest checkpoint (the CSV keeps its rows)",
+        help="continue a stopped run in --out from its newest checkpoint (the CSV keeps its rows; "
+        "train_wall_s goes on from the seconds recorded at that checkpoint)",
     )
     return p.parse_args(argv)
 
@@ -127,6 +131,28 @@ def random_baseline(args: argparse.Namespace) -> dict[str, Any]:
     result = measure(args.env_id, args.random_episodes, args.seed, args.max_episode_steps)
     path.write_text(json.dumps(result, indent=1) + "\n")
     return result
+
+
+def record_seconds(path: Path, step: int, seconds: float) -> None:
+    """Training seconds at a checkpoint's step, so that ``--resume`` continues the clock."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"step": step, "train_wall_s": seconds}) + "\n")
+    os.replace(tmp, path)
+
+
+def resumed_seconds(path: Path, step: int) -> float:
+    """The training seconds recorded at ``step``; NaN (reported as unknown) when none were."""
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        saved = {}
+    if saved.get("step") == step:
+        return float(saved["train_wall_s"])
+    log(
+        f"[learning_curve] no training time recorded at step {step} in {path}: "
+        "train_wall_s of the rows from here on is unknown (nan)"
+    )
+    return math.nan
 
 
 def read_rows(path: Path) -> list[EvalRow]:
@@ -202,6 +228,8 @@ def train(
     if args.max_episode_steps is not None:
         env_overrides["max_episode_steps"] = args.max_episode_steps
     rows: list[EvalRow] = []
+    clock_path = args.out / CLOCK_FILE
+    start_seconds = 0.0
     if args.resume:
         found = latest_checkpoint(args.out / "run")
         if found is None:
@@ -209,6 +237,7 @@ def train(
         dqn = DQN.load(found, resume=True, run_dir=args.out / "run")
         rows = [r for r in read_rows(csv_path) if r.step <= dqn.num_timesteps]
         log(f"[learning_curve] resumed at step {dqn.num_timesteps} from {found}")
+        start_seconds = resumed_seconds(clock_path, dqn.num_timesteps)
     else:
         dqn = DQN(
             config=config,
@@ -217,7 +246,7 @@ def train(
             env_overrides=env_overrides,
             run_dir=args.out / "run",
         )
-    clock = TrainClock()
+    clock = TrainClock(start_seconds)
 
     def evaluate(step: int, episodes: int) -> None:
         train_seconds = clock.seconds
@@ -242,6 +271,9 @@ def train(
         log(f"[learning_curve] {asdict(row)}")
 
     def on_step(progress: Any) -> None:
+        every = dqn.config.checkpoint_every
+        if every and progress.step % every == 0:  # the checkpoint of this step is written
+            record_seconds(clock_path, progress.step, clock.seconds)
         # the last point is taken after learn(), with as many games as the random agent had
         if progress.step % args.eval_every == 0 and progress.step < args.steps:
             evaluate(progress.step, args.eval_episodes)
@@ -315,7 +347,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "best_eval_mean": max(r.eval_mean for r in rows),
             "random_mean": baseline["mean"],
             "random_median": baseline["median"],
-            "final_vs_random": final.eval_mean / baseline["mean"],
+            # None where the random agent scored nothing (short smoke runs): no ratio to it
+            "final_vs_random": final.eval_mean / baseline["mean"] if baseline["mean"] else None,
             "train_sps": final.step / final.train_wall_s if final.train_wall_s else None,
             "csv": str(csv_path),
             "png": str(png_path),
