@@ -86,8 +86,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     unknown = sorted(set(args.arm_list) - set(ARMS))
     if unknown:
         p.error(f"--arms: unknown arm(s) {unknown}; choose from {list(ARMS)}")
-    if args.tiebreak_bias is not None and not 0.0 < args.tiebreak_bias <= 1.0:
-        p.error(f"--tiebreak-bias: must be in (0, 1], got {args.tiebreak_bias}")
+    try:
+        _planner(args)  # the planner's own check of --tiebreak-bias, before any game is played
+    except ValueError as e:
+        p.error(f"--tiebreak-bias: {e}")
     return args
 
 
@@ -113,6 +115,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
     from hybrid_agent.executor import DQN
 
     start = time.perf_counter()
+    planner = _planner(args) if arm in PLANNED else None
     model: str | None = None
     told: str | None = None  # the executor_guided_by the planner is told
     if arm == "random":
@@ -134,7 +137,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         agent = HybridAgent(
             executor=dqn.executor,
             env_id=ENV_ID,
-            planner=_planner(args) if arm in PLANNED else None,
+            planner=planner,
             cadence=Cadence(every_n=args.every_n, mode="sync"),
             explore=args.epsilon,
             executor_guided_by=told,
@@ -154,7 +157,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         "epsilon": None if arm == "random" else args.epsilon,
         "every_n": args.every_n if arm in PLANNED else None,
         "executor_guided_by": told,
-        "tiebreak_bias": _planner(args).tiebreak_bias if told else None,
+        "tiebreak_bias": planner.tiebreak_bias if planner is not None and told else None,
         **{k: v for k, v in describe(returns).items() if k != "n"},
         "mean_length": sum(lengths) / len(lengths),
         "wall_s": round(time.perf_counter() - start, 1),

@@ -151,9 +151,7 @@ class RulesPlanner:
 # --------------------------------------------------------------------------- strategy
 
 
-def rules_strategy(
-    ctx: PlanningContext, *, tiebreak_bias: float = PINBALL_TIEBREAK_BIAS
-) -> Strategy:
+def rules_strategy(ctx: PlanningContext, *, tiebreak_bias: float) -> Strategy:
     if game_of(ctx.env_id) == "VideoPinball":
         return _pinball_strategy(ctx, tiebreak_bias)
     if (
