@@ -1,7 +1,7 @@
 """The hierarchy, measured: random vs planner alone vs executor alone vs both, on Video Pinball.
 
     python -m benchmarks.videopinball_arms [--games 30] [--model DIR] [--arms a,b,...]
-        [--out benchmarks/results/videopinball_arms.json]
+        [--tiebreak-bias B] [--flip-eta K] [--out benchmarks/results/videopinball_arms.json]
 
 Four arms, each playing ``--games`` full games of ``ALE/VideoPinball-v5`` through ``make_env``
 (frameskip 4, sticky actions 0.25, up to 30 no-ops; the random agent's protocol), game *i*
@@ -72,6 +72,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="the rules' bias over an executor that learned them (hierarchical arm only; "
         "default: the rules planner's own, 0.1); sweep it on validation games (--seed-base)",
     )
+    p.add_argument(
+        "--flip-eta",
+        type=float,
+        default=None,
+        help="flip once the ball will reach the flippers within this many agent steps "
+        "(RulesPlanner(flip_eta=); default: the planner's height rule)",
+    )
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="results JSON (merged)")
     p.add_argument(
@@ -87,9 +94,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     if unknown:
         p.error(f"--arms: unknown arm(s) {unknown}; choose from {list(ARMS)}")
     try:
-        _planner(args)  # the planner's own check of --tiebreak-bias, before any game is played
+        _planner(args)  # the planner's own checks of its settings, before any game is played
     except ValueError as e:
-        p.error(f"--tiebreak-bias: {e}")
+        p.error(str(e))
     return args
 
 
@@ -102,9 +109,8 @@ def _untrained_executor_dqn() -> Any:
 def _planner(args: argparse.Namespace) -> Any:
     from hybrid_agent.planner import RulesPlanner
 
-    if args.tiebreak_bias is None:
-        return RulesPlanner()
-    return RulesPlanner(tiebreak_bias=args.tiebreak_bias)
+    settings = {"tiebreak_bias": args.tiebreak_bias, "flip_eta": args.flip_eta}
+    return RulesPlanner(**{k: v for k, v in settings.items() if v is not None})
 
 
 def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
@@ -158,6 +164,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         "every_n": args.every_n if arm in PLANNED else None,
         "executor_guided_by": told,
         "tiebreak_bias": planner.tiebreak_bias if planner is not None and told else None,
+        "flip_eta": planner.flip_eta if planner is not None else None,
         **{k: v for k, v in describe(returns).items() if k != "n"},
         "mean_length": sum(lengths) / len(lengths),
         "wall_s": round(time.perf_counter() - start, 1),

@@ -143,16 +143,25 @@ def test_video_pinball_velocity_plunger_and_flipper_states_match_the_frames() ->
     assert f["ball_on_plunger"] == 1.0 and (f["ball_vx"], f["ball_vy"]) == (0.0, 0.0)
     assert describer.features(env, obs) == f  # asked twice about one frame: the same answer
     previous = f
-    launched = False
+    launched, etas = False, set()
     for action in [5] * 12 + [1] * 2 + [0] * 40:  # pull, release, let it fly
         obs, *_ = env.step(action)
         f = describer.features(env, obs)
         # Velocity is the position change of this agent step, exactly.
         assert f["ball_vx"] == f["ball_x"] - previous["ball_x"]
         assert f["ball_vy"] == f["ball_y"] - previous["ball_y"]
+        # Steps to the flipper line (y = 180) at that speed; 0 below it, capped if not falling.
+        if f["ball_y"] >= 180:
+            assert f["ball_eta"] == 0.0
+        elif f["ball_vy"] > 0:
+            assert f["ball_eta"] == min((180 - f["ball_y"]) / f["ball_vy"], 64.0)
+        else:
+            assert f["ball_eta"] == 64.0
+        etas.add(f["ball_eta"])
         launched |= f["ball_on_plunger"] == 0.0
         previous = f
     assert launched and f["ball_on_plunger"] == 0.0
+    assert any(0.0 < e < 64.0 for e in etas), etas  # the ball fell towards the line at least once
     for held, name in ((4, "left_flipper_up"), (3, "right_flipper_up")):  # LEFT, RIGHT
         obs, *_ = env.step(held)
         obs, *_ = env.step(held)

@@ -24,6 +24,7 @@ from hybrid_agent.planner import RulesPlanner, strategy_problems
 from hybrid_agent.planner.rules import (
     NUDGE_PENALTY,
     PINBALL_FLIP_Y,
+    PINBALL_LOW_Y,
     PINBALL_MID_X,
     PINBALL_NUDGES,
     PINBALL_REST,
@@ -54,7 +55,15 @@ class NudgeQ(TiedQ):
         return q
 
 
-def strategy_for(features: dict[str, float], event: str = "periodic", guided_by: str | None = None):  # type: ignore[no-untyped-def]
+FLIP_ETA = 2.0  # RulesPlanner(flip_eta=): the steps-to-the-flippers rule instead of the height one
+
+
+def strategy_for(
+    features: dict[str, float],
+    event: str = "periodic",
+    guided_by: str | None = None,
+    flip_eta: float | None = None,
+):  # type: ignore[no-untyped-def]
     ctx = PlanningContext(
         env_id=PINBALL,
         event=event,  # type: ignore[arg-type]
@@ -62,7 +71,7 @@ def strategy_for(features: dict[str, float], event: str = "periodic", guided_by:
         action_names=NAMES,
         executor_guided_by=guided_by,
     )
-    strategy = RulesPlanner().strategy(ctx).value
+    strategy = RulesPlanner(flip_eta=flip_eta).strategy(ctx).value
     assert strategy_problems(strategy, ctx) == []
     return strategy
 
@@ -151,6 +160,32 @@ def test_without_the_features_it_needs_no_rule_is_sent() -> None:
     assert s.rules == [] and s.allowed_actions is not None
 
 
+def test_a_rule_is_sent_where_the_environment_has_its_features() -> None:
+    describer = describer_for(PINBALL)
+    sent = dict.fromkeys(describer.feature_names, 0.0)
+    del sent["ball_eta"]  # a client that does not send it
+
+    planner = RulesPlanner(flip_eta=FLIP_ETA)
+
+    def eta_rules(ctx: PlanningContext) -> int:
+        strategy = planner.strategy(ctx).value
+        assert strategy_problems(strategy, ctx) == []
+        return sum(c.feature == "ball_eta" for r in strategy.rules for c in r.when)
+
+    # The env's describer has it (its ranges say so): the rules on it are sent all the same.
+    ranged = PlanningContext(
+        env_id=PINBALL,
+        features=sent,
+        feature_ranges=describer.feature_ranges,
+        action_names=NAMES,
+    )
+    assert eta_rules(ranged) == 2
+    # An environment without it: only those rules are left out, the height rules stay.
+    bare = ranged.model_copy(update={"feature_ranges": {}})
+    assert eta_rules(bare) == 0
+    assert len(planner.strategy(bare).value.rules) == len(planner.strategy(ranged).value.rules) - 2
+
+
 def _play(seed: int, wanted, limit: int = 6000):  # type: ignore[no-untyped-def]
     """Play safe random actions until ``wanted(features)``; return (obs, features) or None."""
     env = make_env(PINBALL, seed=seed, repeat_action_probability=0.0)
@@ -195,13 +230,67 @@ def _play(seed: int, wanted, limit: int = 6000):  # type: ignore[no-untyped-def]
     ],
 )
 def test_rules_fire_on_the_game_states_they_name(name: str, wanted, expected: set[str]) -> None:  # type: ignore[no-untyped-def]
+    _fires_on_a_played_state(name, wanted, expected, flip_eta=None)
+
+
+@pytest.mark.parametrize(
+    ("name", "wanted", "expected"),
+    [
+        (
+            "low-left",
+            lambda f: f["ball_y"] >= PINBALL_LOW_Y + 2 and f["ball_x"] < PINBALL_MID_X - 10,
+            {"LEFT"},
+        ),
+        (
+            # Not yet low, but fast enough to reach the flippers within FLIP_ETA steps.
+            "arriving-left",
+            lambda f: (
+                f["ball_y"] < PINBALL_LOW_Y
+                and 0 < f["ball_eta"] <= FLIP_ETA
+                and f["ball_x"] < PINBALL_MID_X - 10
+            ),
+            {"LEFT"},
+        ),
+        (
+            "arriving-right",
+            lambda f: (
+                f["ball_y"] < PINBALL_LOW_Y
+                and 0 < f["ball_eta"] <= FLIP_ETA
+                and f["ball_x"] > PINBALL_MID_X + 10
+            ),
+            {"RIGHT"},
+        ),
+        (
+            # As low, but slow: the flippers wait down (NOOP), ready to strike.
+            "slow-falling",
+            lambda f: (
+                140 <= f["ball_y"] < PINBALL_LOW_Y and f["ball_eta"] > FLIP_ETA and f["ball_vy"] > 0
+            ),
+            {"NOOP"},
+        ),
+    ],
+)
+def test_flip_eta_rules_fire_on_the_game_states_they_name(
+    name: str, wanted, expected: set[str]
+) -> None:  # type: ignore[no-untyped-def]
+    _fires_on_a_played_state(name, wanted, expected, flip_eta=FLIP_ETA)
+
+
+def _fires_on_a_played_state(name: str, wanted, expected: set[str], flip_eta: float | None) -> None:  # type: ignore[no-untyped-def]
     found = _play(3, wanted)
     assert found is not None, f"no {name} state in the played game"
     obs, features = found
-    strategy = strategy_for(features)
+    strategy = strategy_for(features, flip_eta=flip_eta)
     executor = Executor(networks={"default": TiedQ()}, action_names=NAMES, seed=0)
     chosen = {NAMES[executor.act(obs, strategy, features=features).action] for _ in range(50)}
     assert chosen == expected, (name, features)
+
+
+def test_flip_eta_is_checked() -> None:
+    for bad in (0.0, -1.0, 9.0):
+        with pytest.raises(ValueError, match="flip_eta must be in"):
+            RulesPlanner(flip_eta=bad)
+    assert RulesPlanner().flip_eta is None  # the height rule is the default
 
 
 def test_the_launch_rule_launches_the_real_ball() -> None:

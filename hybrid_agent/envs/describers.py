@@ -65,6 +65,10 @@ VP_FLIPPER_TRAVEL = 48
 VP_NUDGE_METERS = (35, 36, 37)
 VP_TILT = 43  # 0, or 255 once the nudge meter has stayed full: the table is tilted
 VP_REST = (149, 132)  # the ball waits on the plunger here, at the start and after each lost ball
+# A falling ball turns on a raised flipper at y ~ 180 (median of measured turns: 181; the
+# flippers span x ~ 30-75 and 80-130). ``ball_eta`` counts agent steps to this line.
+VP_FLIPPER_LINE = 180
+VP_ETA_CAP = 64.0  # ``ball_eta`` of a ball that rises or hangs: it is not on its way down
 _MAX_VELOCITY_GAP = 16  # emulator frames; a longer gap (reset, skipped calls) reads as 0 velocity
 
 
@@ -76,6 +80,10 @@ class VideoPinballDescriber:
       with FIRE (release) launch it; FIRE alone does not.
     - ``ball_vx``, ``ball_vy``: change of ``ball_x``/``ball_y`` per agent step (4 frames),
       from consecutive calls on the same env; 0 on the first call of an episode.
+    - ``ball_eta``: agent steps until the ball reaches the flipper line (y = 180) at its
+      current vertical speed, ``(180 - ball_y) / ball_vy`` while it falls above the line; 0 at or
+      below the line; 64 (the cap) while it rises or hangs. A rule on it flips ahead of a fast
+      ball and later for a slow one, which a height alone cannot.
     - ``ball_on_plunger``: 1 while the ball waits at the plunger's rest position, else 0.
     - ``left_flipper_y``, ``right_flipper_y``: bytes 98 and 102 (rise while the flipper is
       raised: left 0 down / 48 up, right 128 down / 176 up); ``left_flipper_up``,
@@ -98,6 +106,7 @@ class VideoPinballDescriber:
         "ball_y": (0.0, 255.0),
         "ball_vx": (-255.0, 255.0),
         "ball_vy": (-255.0, 255.0),
+        "ball_eta": (0.0, VP_ETA_CAP),
         "ball_on_plunger": (0.0, 1.0),
         "left_flipper_y": (0.0, 48.0),
         "right_flipper_y": (128.0, 176.0),
@@ -136,6 +145,7 @@ class VideoPinballDescriber:
             "ball_y": float(y),
             "ball_vx": self._velocity[0],
             "ball_vy": self._velocity[1],
+            "ball_eta": _eta(y, self._velocity[1]),
             "ball_on_plunger": float((x, y) == VP_REST),
             "left_flipper_y": float(left),
             "right_flipper_y": float(right),
@@ -158,6 +168,14 @@ class VideoPinballDescriber:
             return (0.0, 0.0)
         scale = 4.0 / gap  # per agent step of 4 frames
         return (float(x - last[1]) * scale, float(y - last[2]) * scale)
+
+
+def _eta(y: int, vy: float) -> float:
+    if y >= VP_FLIPPER_LINE:
+        return 0.0
+    if vy <= 0.0:
+        return VP_ETA_CAP
+    return min((VP_FLIPPER_LINE - y) / vy, VP_ETA_CAP)
 
 
 class ClassicControlDescriber:

@@ -19,8 +19,16 @@ from hybrid_agent.contracts import (
 )
 
 
+def env_features(ctx: PlanningContext) -> list[str]:
+    """The environment's feature names: those reported now and those its describer ranges.
+
+    A client-side session may report fewer than its describer has; a rule may still name the
+    others (their comparisons are false while unreported)."""
+    return list(ctx.features) + [f for f in ctx.feature_ranges if f not in ctx.features]
+
+
 def strategy_problems(strategy: Strategy, ctx: PlanningContext) -> list[str]:
-    return strategy.problems(ctx.action_names, ctx.skills, list(ctx.features) or None)
+    return strategy.problems(ctx.action_names, ctx.skills, env_features(ctx) or None)
 
 
 def reward_problems(spec: RewardSpec, task: TaskInfo) -> list[str]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from hybrid_agent.contracts import PlanningContext
+from hybrid_agent.planner.checks import env_features
 
 
 def _feature_node(schema: dict[str, Any]) -> dict[str, Any] | None:
@@ -26,9 +27,10 @@ def _feature_node(schema: dict[str, Any]) -> dict[str, Any] | None:
 
 
 def narrow_to_features(schema: dict[str, Any], ctx: PlanningContext) -> dict[str, Any]:
-    """``schema`` (mutated and returned) with the rule features limited to ``ctx.features``."""
+    """``schema`` (mutated and returned) with the rule features limited to the environment's
+    (:func:`env_features`: those reported and those its describer ranges)."""
     node = _feature_node(schema)
-    names = sorted(ctx.features)
+    names = sorted(env_features(ctx))
     if node is None or not names:
         return schema
     node["enum"] = names

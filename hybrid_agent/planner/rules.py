@@ -12,8 +12,10 @@ Video Pinball facts used below were measured with ``ale.getRAM()`` on ``ALE/Vide
 - Launching needs ``DOWN`` (pull the plunger) followed by ``FIRE`` (release); ``FIRE`` alone
   leaves the ball resting at ``(ball_x, ball_y) == (149, 132)``, where it also waits after a lost
   life.
-- ``ball_y`` grows downwards (screen coordinates, 27..194); the ball meets the flippers around
-  y = 175..185 and drains past ~190, so "low" is ``ball_y >= 160``. The playfield's middle is at
+- ``ball_y`` grows downwards (screen coordinates, 27..194); a falling ball turns on a raised
+  flipper around y = 180 (the describer's flipper line, which ``ball_eta`` counts down to) and
+  drains past ~190; "low" is ``ball_y >= 160``. It falls 8-12 px per agent step there, which
+  ``ball_eta`` (steps to that line) takes into account. The playfield's middle is at
   ``ball_x`` ~ 80.
 - FIRE together with a direction (``UPFIRE``, ``RIGHTFIRE``, ``LEFTFIRE``) nudges the table:
   every frame of it fills the nudge meter (RAM byte 36, the describer's ``nudge_meter``), and a
@@ -46,6 +48,7 @@ from hybrid_agent.contracts import (
     Suggestion,
     TaskInfo,
 )
+from hybrid_agent.planner.checks import env_features
 
 LIFE_LOST_PENALTY = -100.0  # the seed study's best setting for Video Pinball
 PINBALL_REST = (149.0, 132.0)  # ball position while it waits on the plunger
@@ -59,10 +62,17 @@ NUDGE_PENALTY = -50.0  # per nudge step, in game points; a bumper hit scores 100
 # Flip when the ball is this low on its side of the table (the bare rule of the issue that
 # asked for rules; thresholds chosen by benchmarks/videopinball_arms' rule sweep).
 PINBALL_FLIP_Y = 160.0
+# ``RulesPlanner(flip_eta=K)`` flips instead once the ball will reach the flipper line within K
+# agent steps at its current speed (the describer's ``ball_eta``), and whenever it is
+# PINBALL_LOW_Y low: ahead of a fast ball, later for a slow one. As scripts
+# (benchmarks/videopinball_rule_screen) K = 2 scored above the height rule on two of three sets
+# of games; as the planner, on the arms' reported games, it scored the same (benchmarks/
+# RESULTS.md), so the height rule stays the default until more games decide.
+PINBALL_LOW_Y = 170.0
+PINBALL_MAX_FLIP_ETA = 8.0  # the ball falls 8-12 px a step: 8 steps is the upper playfield
 # A flipper already held up cannot flip: once the ball falls below this, drop the flippers
 # (NOOP) so the flip rules below meet it with a real stroke.
 PINBALL_READY_Y = 120.0
-PINBALL_RULE_FEATURES = ("ball_x", "ball_y", "ball_vy", "ball_on_plunger")
 # An executor trained under these rules (its guide margin taught it their actions;
 # PlanningContext.executor_guided_by == "rules") already follows them where it learned to, and
 # where it departs from them its own values were usually right: overriding it cut the shipped
@@ -110,19 +120,29 @@ class RulesPlanner:
 
     name = "rules"
 
-    def __init__(self, *, tiebreak_bias: float = PINBALL_TIEBREAK_BIAS) -> None:
-        # Only the Video Pinball rules over an executor that learned them use it; a knob so that
-        # benchmarks/videopinball_arms can sweep it on validation games without patching.
+    def __init__(
+        self, *, tiebreak_bias: float = PINBALL_TIEBREAK_BIAS, flip_eta: float | None = None
+    ) -> None:
+        # Both only shape the Video Pinball rules; knobs so that benchmarks/videopinball_arms can
+        # measure them without patching. tiebreak_bias: over an executor that learned the rules.
+        # flip_eta: None flips by height (PINBALL_FLIP_Y), K by steps to the flippers.
         if not 0.0 < tiebreak_bias <= 1.0:
             raise ValueError(
                 f"tiebreak_bias must be in (0, 1], got {tiebreak_bias}: 1 is the full-strength "
                 "rule (the action at least ties the best), smaller only breaks near-ties"
             )
+        if flip_eta is not None and not 0.0 < flip_eta <= PINBALL_MAX_FLIP_ETA:
+            raise ValueError(
+                f"flip_eta must be in (0, {PINBALL_MAX_FLIP_ETA:g}] agent steps, got {flip_eta}: "
+                "flip once the ball will reach the flippers within that many steps "
+                "(None: flip by height)"
+            )
         self.tiebreak_bias = tiebreak_bias
+        self.flip_eta = flip_eta
 
     def strategy(self, ctx: PlanningContext) -> Planned[Strategy]:
         watch = Stopwatch()
-        value = rules_strategy(ctx, tiebreak_bias=self.tiebreak_bias)
+        value = rules_strategy(ctx, tiebreak_bias=self.tiebreak_bias, flip_eta=self.flip_eta)
         return Planned(value, self._call("strategy", watch, ctx.step))
 
     def reward_shaping(self, task: TaskInfo) -> Planned[RewardSpec]:
@@ -151,9 +171,11 @@ class RulesPlanner:
 # --------------------------------------------------------------------------- strategy
 
 
-def rules_strategy(ctx: PlanningContext, *, tiebreak_bias: float) -> Strategy:
+def rules_strategy(
+    ctx: PlanningContext, *, tiebreak_bias: float, flip_eta: float | None
+) -> Strategy:
     if game_of(ctx.env_id) == "VideoPinball":
-        return _pinball_strategy(ctx, tiebreak_bias)
+        return _pinball_strategy(ctx, tiebreak_bias, flip_eta)
     if (
         family_of(ctx.env_id) == "atari"
         and ctx.event != "periodic"
@@ -170,22 +192,26 @@ def rules_strategy(ctx: PlanningContext, *, tiebreak_bias: float) -> Strategy:
     return Strategy(horizon=DEFAULT_HORIZON, rationale="No rule applies; the executor acts alone.")
 
 
-def _pinball_strategy(ctx: PlanningContext, tiebreak_bias: float) -> Strategy:
-    """Launch, then flip on the ball's side when it comes low; never nudge.
+def _pinball_strategy(
+    ctx: PlanningContext, tiebreak_bias: float, flip_eta: float | None
+) -> Strategy:
+    """Launch, then flip on the ball's side when it comes low (or, with ``flip_eta``, as it
+    reaches the flippers); never nudge.
 
     One strategy for every event: its rules act at step rate on the describer's features, so
     asking again every N steps only renews it. For an executor trained under these rules the
     same rules come as tie-breakers (biases of ``tiebreak_bias``, ``PINBALL_TIEBREAK_BIAS`` unless
-    the planner was built with another). Without the features the rules
-    need (a client that sends none) the rules never hold and only the no-nudge mask applies.
+    the planner was built with another). A rule is sent only where the environment has every
+    feature it names (an old describer without the ball's position gets none); a client-side
+    session that does not send one of them (``ball_eta``, say) makes that rule's comparison
+    false, and the others still hold. Before any features are known, all rules are sent.
     """
     names = ctx.action_names
     safe = [a for a in names if a not in PINBALL_NUDGES]
     guided = ctx.executor_guided_by == RulesPlanner.name
     bias = tiebreak_bias if guided else 1.0
     rules: list[StrategyRule] = []
-    has_features = not ctx.features or _known(PINBALL_RULE_FEATURES, ctx.features)
-    if has_features and _known(["DOWN", "FIRE"], names):
+    if _known(["DOWN", "FIRE"], names):
         # The plunger needs DOWN then FIRE; random picks between the two launch within a few
         # steps whatever the executor's Q-values prefer.
         rules.append(
@@ -197,19 +223,34 @@ def _pinball_strategy(ctx: PlanningContext, tiebreak_bias: float) -> Strategy:
             )
         )
     for side, op in (("LEFT", "<"), ("RIGHT", ">=")):
-        if not (has_features and side in names):
+        if side not in names:
             continue
-        rules.append(
-            StrategyRule(
-                when=[
-                    Condition(feature="ball_y", op=">=", value=PINBALL_FLIP_Y),
-                    Condition(feature="ball_x", op=op, value=PINBALL_MID_X),
-                ],
-                action_bias={side: bias},
-                rationale=f"Ball low on the {side.lower()}: raise the {side.lower()} flipper.",
+        flank = Condition(feature="ball_x", op=op, value=PINBALL_MID_X)
+        flip = {side: bias}
+        low = f"Ball low on the {side.lower()}: raise the {side.lower()} flipper."
+        if flip_eta is None:
+            rules.append(
+                StrategyRule(
+                    when=[Condition(feature="ball_y", op=">=", value=PINBALL_FLIP_Y), flank],
+                    action_bias=flip,
+                    rationale=low,
+                )
             )
-        )
-    if has_features and "NOOP" in names:
+            continue
+        rules += [
+            StrategyRule(
+                when=[Condition(feature="ball_eta", op="<=", value=flip_eta), flank],
+                action_bias=flip,
+                rationale=f"Ball about to reach the flippers on the {side.lower()}: "
+                f"raise the {side.lower()} flipper.",
+            ),
+            StrategyRule(
+                when=[Condition(feature="ball_y", op=">=", value=PINBALL_LOW_Y), flank],
+                action_bias=flip,
+                rationale=low,
+            ),
+        ]
+    if "NOOP" in names:
         rules.append(
             StrategyRule(
                 when=[
@@ -220,6 +261,9 @@ def _pinball_strategy(ctx: PlanningContext, tiebreak_bias: float) -> Strategy:
                 rationale="Ball falling towards the flippers: lower them, ready to strike.",
             )
         )
+    known = env_features(ctx)
+    if known:
+        rules = [r for r in rules if _known((c.feature for c in r.when), known)]
     return Strategy(
         allowed_actions=safe if len(safe) < len(names) else None,
         rules=rules,
