@@ -248,7 +248,7 @@ def test_client_sent_features_drive_the_rules(server: LiveServer) -> None:
     low_right = {**base, "ball_x": 120.0, "ball_y": 175.0}
     plunger = {**base, "ball_x": 149.0, "ball_y": 132.0, "ball_on_plunger": 1.0}
     for features, allowed in (
-        (low_left, {"LEFT"}),  # the client sends no ball_eta: rules on it would just not hold
+        (low_left, {"LEFT"}),  # a client may send fewer features than the describer has
         (low_right, {"RIGHT"}),
         (plunger, {"DOWN", "FIRE"}),
     ):

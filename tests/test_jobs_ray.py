@@ -4,13 +4,13 @@ reports through the store like a local worker, and registers its model."""
 from __future__ import annotations
 
 import os
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import ray
 from db_backends import Databases
+from waiting import wait_for
 
 from hybrid_agent.config import get_settings
 from hybrid_agent.store import ModelRegistry, open_store
@@ -53,10 +53,14 @@ def test_ray_backend_runs_a_job_end_to_end(
     assert isinstance(supervisor.backend, RayBackend)  # chosen by settings.job_backend
     supervisor.start()
     try:
-        deadline = time.monotonic() + 180
-        while (job := repo.get(job_id)) is not None and job.status in ("queued", "running"):
-            assert time.monotonic() < deadline, job.progress
-            time.sleep(0.2)
+        # Only a bound on a hang: on a loaded 2-core machine a Ray worker's start and 1,500
+        # steps took over 180 s (3 steps/s beside two CPU-bound benchmarks).
+        job = wait_for(
+            lambda: repo.get(job_id),
+            lambda j: j is None or j.status not in ("queued", "running"),
+            "the Ray job to finish",
+            timeout_s=900,
+        )
     finally:
         supervisor.stop()
 
