@@ -58,6 +58,7 @@ from benchmarks.common import (
 from benchmarks.stats import welch
 from hybrid_agent.envs.describers import VP_ETA_CAP
 from hybrid_agent.planner.rules import (
+    PINBALL_FLIP_Y,
     PINBALL_LOW_Y,
     PINBALL_MID_X,
     PINBALL_NUDGES,
@@ -66,7 +67,6 @@ from hybrid_agent.planner.rules import (
 
 ENV_ID = "ALE/VideoPinball-v5"
 SEED_BASE = 3_000_000
-HEIGHT_FLIP_Y = 160.0  # the planner's PINBALL_FLIP_Y, as a number: the baseline stays fixed
 NUDGE_ZONE = (64.0, 96.0, 160.0, 182.0)  # x0, x1, y0, y1: the middle, above the drain
 EPSILON = 0.05
 DEFAULT_OUT = REPO_ROOT / "benchmarks" / "results" / "videopinball_rule_screen.json"
@@ -77,7 +77,7 @@ class Variant:
     name: str
     side: str = "x"  # "x": the ball's side now; "crossing": where it will cross the line
     eta: float | None = None  # flip when the line is this many steps away (None: by height)
-    flip_y: float = HEIGHT_FLIP_Y
+    flip_y: float = PINBALL_FLIP_Y
     nudge: str | None = None  # "with", "against", "up"
     idle: str = "NOOP"  # where no rule of the planner holds (not low, not falling past 120)
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import pytest
 
 from benchmarks.videopinball_rule_screen import (
-    HEIGHT_FLIP_Y,
     VARIANTS,
     _flip_side,
     _flips,
@@ -28,9 +27,9 @@ def _ball(
 
 def test_the_baseline_is_the_planners_height_rule() -> None:
     base = VARIANTS["baseline"]
-    assert base.flip_y == HEIGHT_FLIP_Y == PINBALL_FLIP_Y
-    assert not _flips(base, _ball(40, HEIGHT_FLIP_Y - 1, vy=12, eta=0.5))
-    assert _flips(base, _ball(40, HEIGHT_FLIP_Y))
+    assert base.flip_y == PINBALL_FLIP_Y
+    assert not _flips(base, _ball(40, PINBALL_FLIP_Y - 1, vy=12, eta=0.5))
+    assert _flips(base, _ball(40, PINBALL_FLIP_Y))
     assert _flip_side(base, _ball(PINBALL_MID_X - 1, 170, vx=10, vy=5, eta=2)) == "LEFT"
     assert _flip_side(base, _ball(PINBALL_MID_X, 170)) == "RIGHT"
     assert _nudge(base, _ball(70, 170, vx=3, vy=8)) is None
