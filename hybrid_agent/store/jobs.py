@@ -16,6 +16,8 @@ ever deleting or rewriting a row.
 
 from __future__ import annotations
 
+import random
+import time
 from collections.abc import Iterable
 from datetime import datetime, timedelta
 from typing import Any
@@ -32,7 +34,10 @@ from hybrid_agent.store.rows import JobEventRow, JobRow, PlannerCallRow, is_id, 
 ACTIVE = ("queued", "running")
 TERMINAL = ("succeeded", "failed", "cancelled")
 RECORD_TYPES = ("metric", "stage_started", "stage_transition", "stage_analysis")
-_SEQ_RETRIES = 20
+# Writers that took the same seq retry together; without a random pause they can collide again
+# and again (4 threads on a busy 2-core machine starved one for 20 tries in a row).
+_SEQ_RETRIES = 100
+_SEQ_BACKOFF_S = 0.002
 # The largest seq a job_events row can hold (a 32-bit INTEGER on PostgreSQL). A reader's
 # "after" beyond it is clamped: nothing lies beyond either way, and PostgreSQL would refuse a
 # larger parameter for the column instead of answering "nothing".
@@ -204,7 +209,7 @@ class JobRepository:
                 with self.store.begin() as s:
                     return _append(s, job_id, type, data)
             except IntegrityError:
-                continue
+                time.sleep(random.uniform(0.0, _SEQ_BACKOFF_S))
         raise RuntimeError(f"job {job_id}: could not append an event after {_SEQ_RETRIES} tries")
 
     def events(
