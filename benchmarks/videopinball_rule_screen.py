@@ -16,6 +16,9 @@ actions among the non-nudge ones. Each variant changes one thing:
   vertical speed (the describer's ``ball_eta <= K``), or whenever ``ball_y >= 170``: the
   rule of ``RulesPlanner(flip_eta=K)``;
 - ``flip-y-Y``: the baseline with another flip height;
+- ``eta-2-up-middle`` / ``eta-2-up``: ``eta-2`` raising both flippers (UP) instead of the
+  ball's side while the ball is within 8 px of the middle, or always: most balls are lost
+  falling through the gap between the flippers (``ball_x`` 76-86 in the last steps);
 - ``...-idle-fire``: FIRE instead of NOOP where none of the planner's rules holds (the ball
   high, or rising), which is what the untrained executor of the arms' ``planner_only`` picks
   there;
@@ -29,7 +32,9 @@ The baseline leaves NOOP where the planner leaves the executor to act, so the sc
 ``benchmarks.videopinball_arms`` measures the planner itself. v5 with sticky actions 0.25 through
 ``make_env`` (the random agent's protocol), game *i* reset with seed ``--seed-base`` + *i* (the
 default, 3,000,000, is neither the arms' reported nor their validation games), raw game score.
-Reports per variant mean / median / std, the balls lost and the mean in-play steps per ball lost,
+Reports per variant mean / median / std, the balls lost (and where: left of the flippers,
+between them, right of them, from the ball's last position; a ball counts as lost when it returns
+to the plunger, so the game's last ball is not counted), the mean in-play steps per ball lost,
 Welch's p against the baseline, then one JSON line.
 """
 
@@ -69,6 +74,10 @@ ENV_ID = "ALE/VideoPinball-v5"
 SEED_BASE = 3_000_000
 NUDGE_ZONE = (64.0, 96.0, 160.0, 182.0)  # x0, x1, y0, y1: the middle, above the drain
 EPSILON = 0.05
+# A ball last seen within this of the middle was lost through the gap between the flippers (they
+# span x ~ 30-75 and 80-130); further out it went past a flipper's outer end.
+MIDDLE_DRAIN = 12.0
+DRAINS = ("left", "middle", "right")
 DEFAULT_OUT = REPO_ROOT / "benchmarks" / "results" / "videopinball_rule_screen.json"
 
 
@@ -79,6 +88,9 @@ class Variant:
     eta: float | None = None  # flip when the line is this many steps away (None: by height)
     flip_y: float = PINBALL_FLIP_Y
     nudge: str | None = None  # "with", "against", "up"
+    # Both flippers (UP) instead of the ball's side while it is this close to the middle (0:
+    # never; inf: always): most balls are lost through the gap between the flippers.
+    both_within: float = 0.0
     idle: str = "NOOP"  # where no rule of the planner holds (not low, not falling past 120)
 
 
@@ -97,6 +109,8 @@ VARIANTS = {
         Variant("nudge-up", nudge="up"),
         Variant("baseline-idle-fire", idle="FIRE"),
         Variant("eta-2-idle-fire", eta=2.0, idle="FIRE"),
+        Variant("eta-2-up-middle", eta=2.0, both_within=8.0),
+        Variant("eta-2-up", eta=2.0, both_within=float("inf")),
     )
 }
 
@@ -120,6 +134,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def _flip_side(v: Variant, f: dict[str, float]) -> str:
     x = f["ball_x"]
+    if abs(x - PINBALL_MID_X) < v.both_within:
+        return "UP"
     if v.side == "crossing" and f["ball_eta"] < VP_ETA_CAP:
         x += f["ball_vx"] * f["ball_eta"]  # constant velocity to the flipper line
     return "LEFT" if x < PINBALL_MID_X else "RIGHT"
@@ -157,6 +173,13 @@ def _idle(v: Variant, f: dict[str, float]) -> str:
     return "NOOP" if falling else v.idle
 
 
+def drain_of(x: float) -> str:
+    """Where a ball last seen at ``x`` was lost: between the flippers, or past one of them."""
+    if abs(x - PINBALL_MID_X) <= MIDDLE_DRAIN:
+        return "middle"
+    return "left" if x < PINBALL_MID_X else "right"
+
+
 def play_game(task: tuple[Variant, int]) -> dict[str, float]:
     """One game of ``variant`` from ``seed``: score, length, balls lost, in-play steps."""
     from hybrid_agent.envs import describer_for, make_env
@@ -170,11 +193,16 @@ def play_game(task: tuple[Variant, int]) -> dict[str, float]:
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     score, steps, in_play, lost, was_on_plunger, done = 0.0, 0, 0, 0, True, False
+    drains = dict.fromkeys(DRAINS, 0)
+    last_x = PINBALL_MID_X
     while not done:
         f = describer.features(env, obs)
         on_plunger = bool(f["ball_on_plunger"])
-        lost += on_plunger and not was_on_plunger
+        if on_plunger and not was_on_plunger:
+            lost += 1
+            drains[drain_of(last_x)] += 1
         was_on_plunger = on_plunger
+        last_x = f["ball_x"]
         if on_plunger:
             name = "DOWN" if rng.random() < 0.5 else "FIRE"
         else:
@@ -188,7 +216,7 @@ def play_game(task: tuple[Variant, int]) -> dict[str, float]:
         steps += 1
         done = terminated or truncated
     env.close()
-    return {"score": score, "length": steps, "lost": lost, "in_play": in_play}
+    return {"score": score, "length": steps, "lost": lost, "in_play": in_play} | drains
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -206,6 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 **{k: v for k, v in describe(scores).items() if k != "n"},
                 "games": args.games,
                 "balls_lost": lost,
+                "drains": {d: sum(g[d] for g in games) for d in DRAINS},
                 "steps_per_ball": sum(g["in_play"] for g in games) / max(lost, 1),
                 "wall_s": round(time.perf_counter() - start, 1),
                 "scores": scores,
@@ -228,7 +257,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print_table(
         f"{ENV_ID}: scripted flipper rules, raw game score ({args.games} games each)",
-        ["variant", "mean", "median", "std", "balls lost", "steps/ball", "p vs baseline"],
+        ["variant", "mean", "median", "std", "balls lost", "l/m/r", "steps/ball", "p vs baseline"],
         [
             [
                 n,
@@ -236,6 +265,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"{r['median']:,.0f}",
                 f"{r['std']:,.0f}",
                 r["balls_lost"],
+                "/".join(str(r["drains"][d]) for d in DRAINS),
                 f"{r['steps_per_ball']:,.0f}",
                 "-" if r["p_vs_baseline"] is None else f"{r['p_vs_baseline']:.2g}",
             ]

@@ -9,6 +9,7 @@ from benchmarks.videopinball_rule_screen import (
     _flip_side,
     _flips,
     _nudge,
+    drain_of,
     parse_args,
 )
 from hybrid_agent.envs.describers import VP_ETA_CAP
@@ -80,3 +81,21 @@ def test_unknown_variants_are_refused_and_the_baseline_always_runs() -> None:
     with pytest.raises(SystemExit):
         parse_args(["--variants", "baseline,flip-everything"])
     assert parse_args(["--variants", "crossing"]).variant_list == ["baseline", "crossing"]
+
+
+def test_up_raises_both_flippers_near_the_middle_or_always() -> None:
+    middle, always = VARIANTS["eta-2-up-middle"], VARIANTS["eta-2-up"]
+    assert _flip_side(middle, _ball(PINBALL_MID_X - 7, 175, vy=10, eta=0.5)) == "UP"
+    assert _flip_side(middle, _ball(PINBALL_MID_X + 7, 175, vy=10, eta=0.5)) == "UP"
+    assert _flip_side(middle, _ball(PINBALL_MID_X - 8, 175, vy=10, eta=0.5)) == "LEFT"
+    assert _flip_side(always, _ball(30, 175, vy=10, eta=0.5)) == "UP"
+    assert _flips(middle, _ball(40, 165, vy=12, eta=1.25)) == _flips(
+        VARIANTS["eta-2"], _ball(40, 165, vy=12, eta=1.25)
+    )
+
+
+def test_a_ball_lost_near_the_middle_went_between_the_flippers() -> None:
+    assert drain_of(PINBALL_MID_X) == "middle"
+    assert drain_of(PINBALL_MID_X - 12) == drain_of(PINBALL_MID_X + 12) == "middle"
+    assert drain_of(9) == "left"
+    assert drain_of(149) == "right"
