@@ -66,8 +66,9 @@ PINBALL_FLIP_Y = 160.0
 # agent steps at its current speed (the describer's ``ball_eta``), and whenever it is
 # PINBALL_LOW_Y low: ahead of a fast ball, later for a slow one. As scripts
 # (benchmarks/videopinball_rule_screen) K = 2 scored above the height rule on two of three sets
-# of games; as the planner, on the arms' reported games, it scored the same (benchmarks/
-# RESULTS.md), so the height rule stays the default until more games decide.
+# of games; as the planner it scored the same over an untrained executor, and at full strength
+# over the shipped one the same as that executor alone (100 games: 69,004 against 69,931;
+# benchmarks/RESULTS.md), so it is an option, not the default.
 PINBALL_LOW_Y = 170.0
 PINBALL_MAX_FLIP_ETA = 8.0  # the ball falls 8-12 px a step: 8 steps is the upper playfield
 # A flipper already held up cannot flip: once the ball falls below this, drop the flippers
