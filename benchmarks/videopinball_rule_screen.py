@@ -18,7 +18,7 @@ actions among the non-nudge ones. Each variant changes one thing:
 - ``flip-y-Y``: the baseline with another flip height;
 - ``eta-2-up-middle`` / ``eta-2-up``: ``eta-2`` raising both flippers (UP) instead of the
   ball's side while the ball is within 8 px of the middle, or always: most balls are lost
-  falling through the gap between the flippers (``ball_x`` 76-86 in the last steps);
+  falling through the gap between the flippers (about 60%: the ``l/m/r`` column);
 - ``...-idle-fire``: FIRE instead of NOOP where none of the planner's rules holds (the ball
   high, or rising), which is what the untrained executor of the arms' ``planner_only`` picks
   there;
