@@ -79,6 +79,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="flip once the ball will reach the flippers within this many agent steps "
         "(RulesPlanner(flip_eta=); default: the planner's height rule)",
     )
+    p.add_argument(
+        "--zone-epsilon",
+        type=float,
+        default=None,
+        help="the executor's random-action rate while the flip and flippers-down rules hold "
+        "(RulesPlanner(zone_epsilon=); default: the executor's own --epsilon)",
+    )
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="results JSON (merged)")
     p.add_argument(
@@ -109,7 +116,11 @@ def _untrained_executor_dqn() -> Any:
 def _planner(args: argparse.Namespace) -> Any:
     from hybrid_agent.planner import RulesPlanner
 
-    settings = {"tiebreak_bias": args.tiebreak_bias, "flip_eta": args.flip_eta}
+    settings = {
+        "tiebreak_bias": args.tiebreak_bias,
+        "flip_eta": args.flip_eta,
+        "zone_epsilon": args.zone_epsilon,
+    }
     return RulesPlanner(**{k: v for k, v in settings.items() if v is not None})
 
 
@@ -165,6 +176,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         "executor_guided_by": told,
         "tiebreak_bias": planner.tiebreak_bias if planner is not None and told else None,
         "flip_eta": planner.flip_eta if planner is not None else None,
+        "zone_epsilon": planner.zone_epsilon if planner is not None else None,
         **{k: v for k, v in describe(returns).items() if k != "n"},
         "mean_length": sum(lengths) / len(lengths),
         "wall_s": round(time.perf_counter() - start, 1),

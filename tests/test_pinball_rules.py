@@ -293,6 +293,44 @@ def test_flip_eta_is_checked() -> None:
     assert RulesPlanner().flip_eta is None  # the height rule is the default
 
 
+def test_zone_epsilon_sets_the_random_actions_near_the_flippers_only() -> None:
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="zone_epsilon must be in"):
+            RulesPlanner(zone_epsilon=bad)
+    features = dict.fromkeys(describer_for(PINBALL).feature_names, 0.0)
+    for guided_by, flip_eta in ((None, None), ("rules", None), ("rules", FLIP_ETA)):
+        ctx = PlanningContext(
+            env_id=PINBALL,
+            event="periodic",
+            features=features,
+            action_names=NAMES,
+            executor_guided_by=guided_by,
+        )
+        plain = RulesPlanner(flip_eta=flip_eta).strategy(ctx).value
+        calm = RulesPlanner(flip_eta=flip_eta, zone_epsilon=0.0).strategy(ctx).value
+        assert [r.when for r in calm.rules] == [r.when for r in plain.rules]
+        for before, after in zip(plain.rules, calm.rules, strict=True):
+            launch = before.allowed_actions == ["DOWN", "FIRE"]
+            # The launch keeps its own random actions; every rule near the flippers gets 0.
+            assert after.epsilon == (before.epsilon if launch else 0.0)
+            assert after.action_bias == before.action_bias
+    # Evaluated per step: greedy while the ball falls low on the left, the executor's rate above.
+    executor = Executor(networks={"default": TiedQ()}, action_names=NAMES, seed=0)
+    obs = np.zeros((4, 84, 84), np.uint8)
+    calm = strategy_for_zone(features)
+    low = {**features, "ball_x": 40.0, "ball_y": 170.0, "ball_vy": 8.0}
+    picks = {NAMES[executor.act(obs, calm, explore=1.0, features=low).action] for _ in range(50)}
+    assert picks == {"LEFT"}
+    high = {**features, "ball_x": 40.0, "ball_y": 60.0, "ball_vy": -8.0}
+    picks = {NAMES[executor.act(obs, calm, explore=1.0, features=high).action] for _ in range(50)}
+    assert len(picks) > 1
+
+
+def strategy_for_zone(features: dict[str, float]):  # type: ignore[no-untyped-def]
+    ctx = PlanningContext(env_id=PINBALL, event="periodic", features=features, action_names=NAMES)
+    return RulesPlanner(zone_epsilon=0.0).strategy(ctx).value
+
+
 def test_the_launch_rule_launches_the_real_ball() -> None:
     env = make_env(PINBALL, seed=0)  # sticky actions as in v5
     describer = describer_for(PINBALL)

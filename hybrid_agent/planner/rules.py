@@ -122,11 +122,17 @@ class RulesPlanner:
     name = "rules"
 
     def __init__(
-        self, *, tiebreak_bias: float = PINBALL_TIEBREAK_BIAS, flip_eta: float | None = None
+        self,
+        *,
+        tiebreak_bias: float = PINBALL_TIEBREAK_BIAS,
+        flip_eta: float | None = None,
+        zone_epsilon: float | None = None,
     ) -> None:
-        # Both only shape the Video Pinball rules; knobs so that benchmarks/videopinball_arms can
-        # measure them without patching. tiebreak_bias: over an executor that learned the rules.
-        # flip_eta: None flips by height (PINBALL_FLIP_Y), K by steps to the flippers.
+        # All three only shape the Video Pinball rules; knobs so that benchmarks/videopinball_arms
+        # can measure them without patching. tiebreak_bias: over an executor that learned the
+        # rules. flip_eta: None flips by height (PINBALL_FLIP_Y), K by steps to the flippers.
+        # zone_epsilon: the executor's exploration while the ball falls to or sits near the
+        # flippers (the flip and flippers-down rules); None keeps the executor's own.
         if not 0.0 < tiebreak_bias <= 1.0:
             raise ValueError(
                 f"tiebreak_bias must be in (0, 1], got {tiebreak_bias}: 1 is the full-strength "
@@ -138,12 +144,23 @@ class RulesPlanner:
                 "flip once the ball will reach the flippers within that many steps "
                 "(None: flip by height)"
             )
+        if zone_epsilon is not None and not 0.0 <= zone_epsilon <= 1.0:
+            raise ValueError(
+                f"zone_epsilon must be in [0, 1], got {zone_epsilon}: the executor's random-action "
+                "rate near the flippers (None: keep its own)"
+            )
         self.tiebreak_bias = tiebreak_bias
         self.flip_eta = flip_eta
+        self.zone_epsilon = zone_epsilon
 
     def strategy(self, ctx: PlanningContext) -> Planned[Strategy]:
         watch = Stopwatch()
-        value = rules_strategy(ctx, tiebreak_bias=self.tiebreak_bias, flip_eta=self.flip_eta)
+        value = rules_strategy(
+            ctx,
+            tiebreak_bias=self.tiebreak_bias,
+            flip_eta=self.flip_eta,
+            zone_epsilon=self.zone_epsilon,
+        )
         return Planned(value, self._call("strategy", watch, ctx.step))
 
     def reward_shaping(self, task: TaskInfo) -> Planned[RewardSpec]:
@@ -173,10 +190,14 @@ class RulesPlanner:
 
 
 def rules_strategy(
-    ctx: PlanningContext, *, tiebreak_bias: float, flip_eta: float | None
+    ctx: PlanningContext,
+    *,
+    tiebreak_bias: float,
+    flip_eta: float | None,
+    zone_epsilon: float | None,
 ) -> Strategy:
     if game_of(ctx.env_id) == "VideoPinball":
-        return _pinball_strategy(ctx, tiebreak_bias, flip_eta)
+        return _pinball_strategy(ctx, tiebreak_bias, flip_eta, zone_epsilon)
     if (
         family_of(ctx.env_id) == "atari"
         and ctx.event != "periodic"
@@ -194,7 +215,7 @@ def rules_strategy(
 
 
 def _pinball_strategy(
-    ctx: PlanningContext, tiebreak_bias: float, flip_eta: float | None
+    ctx: PlanningContext, tiebreak_bias: float, flip_eta: float | None, zone_epsilon: float | None
 ) -> Strategy:
     """Launch, then flip on the ball's side when it comes low (or, with ``flip_eta``, as it
     reaches the flippers); never nudge.
@@ -202,10 +223,12 @@ def _pinball_strategy(
     One strategy for every event: its rules act at step rate on the describer's features, so
     asking again every N steps only renews it. For an executor trained under these rules the
     same rules come as tie-breakers (biases of ``tiebreak_bias``, ``PINBALL_TIEBREAK_BIAS`` unless
-    the planner was built with another). A rule is sent only where the environment has every
-    feature it names (an old describer without the ball's position gets none); a client-side
-    session that does not send one of them (``ball_eta``, say) makes that rule's comparison
-    false, and the others still hold. Before any features are known, all rules are sent.
+    the planner was built with another). With ``zone_epsilon`` the flip and flippers-down rules
+    also set the executor's random-action rate while they hold. A rule is sent only where the
+    environment has every feature it names (an old describer without the ball's position gets
+    none); a client-side session that does not send one of them (``ball_eta``, say) makes that
+    rule's comparison false, and the others still hold. Before any features are known, all
+    rules are sent.
     """
     names = ctx.action_names
     safe = [a for a in names if a not in PINBALL_NUDGES]
@@ -234,6 +257,7 @@ def _pinball_strategy(
                 StrategyRule(
                     when=[Condition(feature="ball_y", op=">=", value=PINBALL_FLIP_Y), flank],
                     action_bias=flip,
+                    epsilon=zone_epsilon,
                     rationale=low,
                 )
             )
@@ -242,12 +266,14 @@ def _pinball_strategy(
             StrategyRule(
                 when=[Condition(feature="ball_eta", op="<=", value=flip_eta), flank],
                 action_bias=flip,
+                epsilon=zone_epsilon,
                 rationale=f"Ball about to reach the flippers on the {side.lower()}: "
                 f"raise the {side.lower()} flipper.",
             ),
             StrategyRule(
                 when=[Condition(feature="ball_y", op=">=", value=PINBALL_LOW_Y), flank],
                 action_bias=flip,
+                epsilon=zone_epsilon,
                 rationale=low,
             ),
         ]
@@ -259,6 +285,7 @@ def _pinball_strategy(
                     Condition(feature="ball_vy", op=">", value=0.0),
                 ],
                 action_bias={"NOOP": bias},
+                epsilon=zone_epsilon,
                 rationale="Ball falling towards the flippers: lower them, ready to strike.",
             )
         )
