@@ -132,7 +132,9 @@ class RulesPlanner:
         # can measure them without patching. tiebreak_bias: over an executor that learned the
         # rules. flip_eta: None flips by height (PINBALL_FLIP_Y), K by steps to the flippers.
         # zone_epsilon: the executor's exploration while the ball falls to or sits near the
-        # flippers (the flip and flippers-down rules); None keeps the executor's own.
+        # flippers (the flip and flippers-down rules); None keeps the executor's own. Measured at
+        # 0 over the shipped executor: it cradles the ball on a held flipper until the step cap
+        # (12 of 27 games; benchmarks/RESULTS.md), so None is the default.
         if not 0.0 < tiebreak_bias <= 1.0:
             raise ValueError(
                 f"tiebreak_bias must be in (0, 1], got {tiebreak_bias}: 1 is the full-strength "
