@@ -63,6 +63,7 @@ def strategy_for(
     event: str = "periodic",
     guided_by: str | None = None,
     flip_eta: float | None = None,
+    zone_epsilon: float | None = None,
 ):  # type: ignore[no-untyped-def]
     ctx = PlanningContext(
         env_id=PINBALL,
@@ -71,7 +72,8 @@ def strategy_for(
         action_names=NAMES,
         executor_guided_by=guided_by,
     )
-    strategy = RulesPlanner(flip_eta=flip_eta).strategy(ctx).value
+    planner = RulesPlanner(flip_eta=flip_eta, zone_epsilon=zone_epsilon)
+    strategy = planner.strategy(ctx).value
     assert strategy_problems(strategy, ctx) == []
     return strategy
 
@@ -299,15 +301,8 @@ def test_zone_epsilon_sets_the_random_actions_near_the_flippers_only() -> None:
             RulesPlanner(zone_epsilon=bad)
     features = dict.fromkeys(describer_for(PINBALL).feature_names, 0.0)
     for guided_by, flip_eta in ((None, None), ("rules", None), ("rules", FLIP_ETA)):
-        ctx = PlanningContext(
-            env_id=PINBALL,
-            event="periodic",
-            features=features,
-            action_names=NAMES,
-            executor_guided_by=guided_by,
-        )
-        plain = RulesPlanner(flip_eta=flip_eta).strategy(ctx).value
-        calm = RulesPlanner(flip_eta=flip_eta, zone_epsilon=0.0).strategy(ctx).value
+        plain = strategy_for(features, guided_by=guided_by, flip_eta=flip_eta)
+        calm = strategy_for(features, guided_by=guided_by, flip_eta=flip_eta, zone_epsilon=0.0)
         assert [r.when for r in calm.rules] == [r.when for r in plain.rules]
         for before, after in zip(plain.rules, calm.rules, strict=True):
             launch = before.allowed_actions == ["DOWN", "FIRE"]
@@ -317,18 +312,13 @@ def test_zone_epsilon_sets_the_random_actions_near_the_flippers_only() -> None:
     # Evaluated per step: greedy while the ball falls low on the left, the executor's rate above.
     executor = Executor(networks={"default": TiedQ()}, action_names=NAMES, seed=0)
     obs = np.zeros((4, 84, 84), np.uint8)
-    calm = strategy_for_zone(features)
+    calm = strategy_for(features, zone_epsilon=0.0)
     low = {**features, "ball_x": 40.0, "ball_y": 170.0, "ball_vy": 8.0}
     picks = {NAMES[executor.act(obs, calm, explore=1.0, features=low).action] for _ in range(50)}
     assert picks == {"LEFT"}
     high = {**features, "ball_x": 40.0, "ball_y": 60.0, "ball_vy": -8.0}
     picks = {NAMES[executor.act(obs, calm, explore=1.0, features=high).action] for _ in range(50)}
     assert len(picks) > 1
-
-
-def strategy_for_zone(features: dict[str, float]):  # type: ignore[no-untyped-def]
-    ctx = PlanningContext(env_id=PINBALL, event="periodic", features=features, action_names=NAMES)
-    return RulesPlanner(zone_epsilon=0.0).strategy(ctx).value
 
 
 def test_the_launch_rule_launches_the_real_ball() -> None:
