@@ -163,6 +163,22 @@ def test_a_tilted_drought_names_the_dominant_action_and_the_tilt() -> None:
     assert "tilted" not in plain.summary and "tilted_share" not in plain.evidence[0].metrics
 
 
+def test_a_long_drought_fires_in_a_long_episode_too() -> None:
+    # A ball cradled on a held flipper: 1,200 dry steps with one action held at the end of a
+    # game of 6,000 (a fifth of it, under drought_fraction): long enough in itself.
+    n, start = 6000, 4800
+    rewards = np.where(np.arange(n) % 10 == 0, 10.0, 0.0)
+    rewards[start:] = 0.0
+    actions = np.zeros(n, dtype=np.int64)
+    actions[start:] = NAMES.index("UP")  # the flipper button held
+    rec = record(n, rewards=rewards, shaped_rewards=rewards, actions=actions)
+    [f] = detect_reward_drought(rec, "c")
+    assert (f.evidence[0].step_start, f.evidence[0].step_end) == (start - 9, n - 1)
+    assert "UP took 99%" in f.summary and f.severity == "warning"
+    rewards[start + 200 :: 100] = 10.0  # dry stretches of 99-209 steps: nothing to report
+    assert detect_reward_drought(record(n, rewards=rewards, shaped_rewards=rewards)) == []
+
+
 def test_reward_drought_critical_without_any_reward() -> None:
     zero = np.zeros(300)
     [f] = detect_reward_drought(record(300, rewards=zero, shaped_rewards=zero))

@@ -33,9 +33,12 @@ class Thresholds:
     # early death: a life lost within this many steps of its start (episode start or last loss)
     early_death_steps: int = 150
     early_death_critical_fraction: float = 0.5
-    # reward drought: longest stretch of zero raw reward, as a fraction of the episode
+    # reward drought: longest stretch of zero raw reward, as a fraction of the episode ...
     drought_fraction: float = 0.5
     drought_min_steps: int = 50
+    # ... or this long whatever the episode's length: a Video Pinball ball cradled on a held
+    # flipper scores nothing for thousands of steps, yet in a long game that is under half of it
+    drought_long_steps: int = 1000
     # loops: observation hashes repeating with a period up to this, for at least min steps
     loop_max_period: int = 32
     loop_min_steps: int = 30
@@ -207,7 +210,8 @@ def detect_early_death(
 def detect_reward_drought(
     record: EpisodeRecord, episode_id: str | None = None, th: Thresholds = DEFAULT_THRESHOLDS
 ) -> list[Finding]:
-    """The longest stretch of zero raw reward, when it is a large part of the episode."""
+    """The longest stretch of zero raw reward, when it is a large part of the episode or long
+    in itself (``drought_long_steps``)."""
     steps = record.length
     stretches = runs(record.steps["rewards"] == 0)
     if not stretches:
@@ -215,7 +219,9 @@ def detect_reward_drought(
     start, end = max(stretches, key=lambda r: r[1] - r[0])
     length = end - start
     fraction = length / steps
-    if length < th.drought_min_steps or fraction < th.drought_fraction:
+    if length < th.drought_min_steps or (
+        fraction < th.drought_fraction and length < th.drought_long_steps
+    ):
         return []
     severity: Severity = "critical" if length == steps else "warning"
     names = action_labels(record)
