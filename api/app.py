@@ -114,6 +114,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             max_batch=settings.act_batch_max,
             window_s=settings.act_batch_window_ms / 1000.0,
             max_queue=settings.act_batch_queue,
+            alone_s=settings.act_batch_alone_ms / 1000.0,
             on_batch=lambda size, _seconds: metrics.act_batch_size.observe(size),
         )
         if settings.act_batch_max > 1

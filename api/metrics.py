@@ -50,6 +50,11 @@ class Metrics:
             buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024),
             registry=self.registry,
         )
+        self.act_inline = Counter(
+            "hybrid_agent_act_inline_total",
+            "Act requests of batched models answered without the batcher (the session was alone).",
+            registry=self.registry,
+        )
         self.planner_calls = Counter(
             "hybrid_agent_planner_calls_total",
             "Planner calls by backend, capability and outcome (ok, repaired, fallback).",

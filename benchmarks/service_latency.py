@@ -21,6 +21,9 @@ one with the act batcher (the default settings: acts of different sessions of on
 that arrive together share one forward, ``hybrid_agent/executor/batching.py``) and one without
 it (``HYBRID_AGENT_ACT_BATCH_MAX=1``: one forward per request on the event loop, as before the
 batcher), and prints each batched case's req/s and p99 as a ratio of the unbatched one.
+``--batching always`` adds a server whose batcher takes every act, a lone session's too
+(``HYBRID_AGENT_ACT_BATCH_ALONE_MS=0``: how the batcher served before lone sessions acted
+without it).
 Targets at 8 clients on CartPole (issue 4): p50 <= 3 ms, p99 <= 10 ms, >= 500 requests/s.
 Targets of the batched Video Pinball path (issue 13): >= 3x the unbatched req/s at 8 and 32
 clients, p99 <= 20 ms at 8 clients; CartPole at 1 client no slower than unbatched.
@@ -49,7 +52,12 @@ from benchmarks.common import REPO_ROOT, describe, emit_json, log, machine_info,
 ENVS = {"cartpole": "CartPole-v1", "vp": "ALE/VideoPinball-v5"}
 TARGETS = {"clients": 8, "p50_ms": 3.0, "p99_ms": 10.0, "rps": 500.0}
 BATCHED_TARGETS = {"vp_rps_ratio": 3.0, "vp_p99_ms_8_clients": 20.0, "cartpole_1_client_ratio": 1.0}
-MODES = {"on": {}, "off": {"HYBRID_AGENT_ACT_BATCH_MAX": "1"}}
+MODES = {
+    "on": {},
+    "off": {"HYBRID_AGENT_ACT_BATCH_MAX": "1"},
+    # The batcher as it was before a lone session acted without it: every act goes through it.
+    "always": {"HYBRID_AGENT_ACT_BATCH_ALONE_MS": "0"},
+}
 
 
 def free_port() -> int:
@@ -238,14 +246,16 @@ def run_cases(args: argparse.Namespace, mode: str) -> list[dict[str, Any]]:
 
 
 def ratios(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Each batched case beside the unbatched one of the same env and client count."""
+    """Each batched case (``on``, ``always``) beside the unbatched one of the same env and
+    client count."""
     off = {(r["env_id"], r["clients"]): r for r in rows if r["batching"] == "off"}
     out = []
     for r in rows:
         peer = off.get((r["env_id"], r["clients"]))
-        if r["batching"] == "on" and peer is not None:
+        if r["batching"] != "off" and peer is not None:
             out.append(
                 {
+                    "batching": r["batching"],
                     "env_id": r["env_id"],
                     "clients": r["clients"],
                     "rps_ratio": r["rps"] / peer["rps"],
@@ -257,8 +267,9 @@ def ratios(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def batched_verdict(compared: list[dict[str, Any]]) -> bool | None:
-    vp = {c["clients"]: c for c in compared if c["env_id"] == ENVS["vp"]}
-    cartpole = {c["clients"]: c for c in compared if c["env_id"] == ENVS["cartpole"]}
+    served = [c for c in compared if c["batching"] == "on"]  # the default settings' server
+    vp = {c["clients"]: c for c in served if c["env_id"] == ENVS["vp"]}
+    cartpole = {c["clients"]: c for c in served if c["env_id"] == ENVS["cartpole"]}
     if not ({8, 32} <= vp.keys() and 1 in cartpole):
         return None  # not every case of the targets was run
     return (
@@ -278,7 +289,8 @@ def main() -> None:
         nargs="+",
         choices=sorted(MODES),
         default=["on", "off"],
-        help="servers to measure: with the act batcher (on), without it (off), or both",
+        help="servers to measure: with the act batcher (on, the default settings), without "
+        "it (off), or with it for every act, a lone session's too (always: alone_ms 0)",
     )
     args = parser.parse_args()
     rows = [row for mode in args.batching for row in run_cases(args, mode)]
@@ -316,9 +328,16 @@ def main() -> None:
     if compared:
         print_table(
             "batched vs unbatched, same run",
-            ["env", "clients", "req/s ratio", "p99 ms on", "p99 ms off"],
+            ["batching", "env", "clients", "req/s ratio", "p99 ms batched", "p99 ms off"],
             [
-                [c["env_id"], c["clients"], c["rps_ratio"], c["p99_ms_on"], c["p99_ms_off"]]
+                [
+                    c["batching"],
+                    c["env_id"],
+                    c["clients"],
+                    c["rps_ratio"],
+                    c["p99_ms_on"],
+                    c["p99_ms_off"],
+                ]
                 for c in compared
             ],
         )

@@ -125,7 +125,8 @@ class Settings(BaseSettings):
     torch_threads: int | None = Field(None, ge=1, le=256, description="torch intra-op threads.")
     # Dynamic batching of session act requests (hybrid_agent/executor/batching.py): a forward
     # of the Nature CNN at batch 32 costs far less than 32 forwards of one, while a lone client
-    # never waits (the window is only spent waiting for clients just answered).
+    # never waits (the window is only spent waiting for clients just answered) and skips the
+    # hand-off to the batcher's thread altogether.
     act_batch_max: int = Field(
         32,
         ge=1,
@@ -138,6 +139,13 @@ class Settings(BaseSettings):
         le=50,
         description="Longest wait, after a batch's first act request, for clients just answered "
         "to ask again (0 = batch only what is already queued).",
+    )
+    act_batch_alone_ms: float = Field(
+        20.0,
+        ge=0,
+        le=1000,
+        description="A session acts without the batcher (on the event loop) when no other "
+        "session of its model asked within this many ms (0 = every act is batched).",
     )
     act_batch_queue: int = Field(
         1024, ge=1, le=100_000, description="Act requests waiting for a forward at once; then 429."

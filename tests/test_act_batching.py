@@ -24,6 +24,7 @@ from hybrid_agent.config import Settings
 from hybrid_agent.contracts import Condition, Strategy, StrategyRule
 from hybrid_agent.executor import ActResult, Executor, build_q_network, get_preset
 from hybrid_agent.executor.batching import (
+    MAX_ALONE_S,
     MAX_BATCH_LIMIT,
     MAX_WINDOW_S,
     ActBatcher,
@@ -521,6 +522,8 @@ def test_close_lets_the_batch_in_flight_finish() -> None:
         ({"window_s": -0.001}, "window_s"),
         ({"window_s": MAX_WINDOW_S + 0.001}, "window_s"),
         ({"max_queue": 0}, "max_queue"),
+        ({"alone_s": -0.001}, "alone_s"),
+        ({"alone_s": MAX_ALONE_S + 0.001}, "alone_s"),
     ],
 )
 def test_bounds_are_refused_naming_the_field(kwargs: dict[str, Any], field: str) -> None:
@@ -530,19 +533,25 @@ def test_bounds_are_refused_naming_the_field(kwargs: dict[str, Any], field: str)
 
 def test_the_settings_bounds_are_the_batchers() -> None:
     defaults = Settings()
-    assert (defaults.act_batch_max, defaults.act_batch_window_ms, defaults.act_batch_queue) == (
-        32,
-        2.0,
-        1024,
-    )
+    assert (
+        defaults.act_batch_max,
+        defaults.act_batch_window_ms,
+        defaults.act_batch_queue,
+        defaults.act_batch_alone_ms,
+    ) == (32, 2.0, 1024, 20.0)
     for settings in (
-        Settings(act_batch_max=1, act_batch_window_ms=0, act_batch_queue=1),
-        Settings(act_batch_max=MAX_BATCH_LIMIT, act_batch_window_ms=MAX_WINDOW_S * 1000),
+        Settings(act_batch_max=1, act_batch_window_ms=0, act_batch_queue=1, act_batch_alone_ms=0),
+        Settings(
+            act_batch_max=MAX_BATCH_LIMIT,
+            act_batch_window_ms=MAX_WINDOW_S * 1000,
+            act_batch_alone_ms=MAX_ALONE_S * 1000,
+        ),
     ):
         ActBatcher(
             max_batch=settings.act_batch_max,
             window_s=settings.act_batch_window_ms / 1000,
             max_queue=settings.act_batch_queue,
+            alone_s=settings.act_batch_alone_ms / 1000,
         ).close()
     for bad in (
         {"act_batch_max": 0},
@@ -550,6 +559,8 @@ def test_the_settings_bounds_are_the_batchers() -> None:
         {"act_batch_window_ms": MAX_WINDOW_S * 1000 + 1},
         {"act_batch_window_ms": -1},
         {"act_batch_queue": 0},
+        {"act_batch_alone_ms": -1},
+        {"act_batch_alone_ms": MAX_ALONE_S * 1000 + 1},
     ):
         with pytest.raises(ValidationError, match=next(iter(bad))):
             Settings(**bad)

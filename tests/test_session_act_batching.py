@@ -140,3 +140,33 @@ def test_cartpole_acts_do_not_go_through_the_batcher(server: LiveServer) -> None
     with batcher(server).hold():  # a batched act would wait here for the release
         answer = server.client.post(r.json()["links"]["act"], json={"observation": [0.0] * 4})
     assert answer.status_code == 200
+
+
+def inline_count(live: LiveServer) -> float:
+    text = live.client.get("/metrics").text
+    return next(
+        float(line.rsplit(" ", 1)[1])
+        for line in text.splitlines()
+        if line.startswith("hybrid_agent_act_inline_total")
+    )
+
+
+def test_a_lone_session_acts_without_the_batcher_and_gets_the_same_answer(
+    server: LiveServer,
+) -> None:
+    s = open_vp(server)
+    executor = server.app.state.sessions.get(s["id"]).agent.executor
+    shared = executor.networks[executor.default]
+    # Once no other session of the model has asked for `alone_ms` (the earlier tests' did).
+    wait_until(lambda: batcher(server).claim_inline(executor, shared), "the session to be alone")
+    network = load_network(SHIPPED_MODELS_DIR / "videopinball-dqn")
+    before, batches = inline_count(server), batch_counts(server)
+    for i in range(3):
+        r = server.client.post(s["links"]["act"], json=act_body(frames(i)))
+        assert r.status_code == 200, r.text
+        with torch.inference_mode():
+            q = network(torch.from_numpy(frames(i)).unsqueeze(0))[0].numpy()
+        np.testing.assert_allclose(r.json()["q_values"], q, rtol=1e-4, atol=1e-5)
+        assert r.json()["step"] == i
+    assert inline_count(server) == before + 3
+    assert batch_counts(server) == batches  # no forward of the batcher

@@ -218,13 +218,17 @@ def act(session_id: str, raw_body: bytes, state: Any) -> Response:
 def _act_parsed(state: Any, body: ActRequest, session: Session, obs: Any) -> Response:
     start = time.perf_counter()
     with session.lock:
-        planned = _begin_act(session, body, obs)
-        executor = session.agent.executor
-        result = executor.act(
-            obs, planned.strategy, explore=session.agent.explore, features=planned.features
-        )
-        outcome = session.end_act(planned, result)
+        outcome = _act_locked(session, body, obs)
     return _answer(state, session, outcome, start)
+
+
+def _act_locked(session: Session, body: ActRequest, obs: Any) -> ActOutcome:
+    """One act with its forward here, on this thread; the caller holds ``session.lock``."""
+    planned = _begin_act(session, body, obs)
+    result = session.agent.executor.act(
+        obs, planned.strategy, explore=session.agent.explore, features=planned.features
+    )
+    return session.end_act(planned, result)
 
 
 async def act_batched(
@@ -233,8 +237,9 @@ async def act_batched(
     """:func:`act` with the forward pass done by the act batcher, shared with the acts of other
     sessions of the same model that arrive together (one forward for all of them, off the
     event loop). Same answers and errors as :func:`act`; 429 when the batcher's queue is full.
-    A session whose lock is taken (a concurrent act of the same session) or that is not
-    batched (:attr:`Session.batched`) is served as :func:`act` serves it."""
+    A session that acts alone (``ActBatcher.claim_inline``), one whose lock is taken (a
+    concurrent act of the same session) or one that is not batched (:attr:`Session.batched`)
+    is served as :func:`act` serves it."""
     body, session, obs = _act_request(session_id, raw_body, state)
     if not session.batched:
         return _act_parsed(state, body, session, obs)
@@ -242,6 +247,16 @@ async def act_batched(
         # Waiting for the lock on the event loop would stall it: wait in a thread instead.
         return await run_in_threadpool(act, session_id, raw_body, state)
     start = time.perf_counter()
+    executor = session.agent.executor
+    if batcher.claim_inline(executor, executor.networks[executor.default]):
+        # Alone (no other session of this model acting): a hand-off to the batcher's thread
+        # would only add latency, so act here as `act` does.
+        try:
+            outcome = _act_locked(session, body, obs)
+        finally:
+            session.lock.release()
+        state.metrics.act_inline.inc()
+        return _answer(state, session, outcome, start)
     try:
         batcher.ensure_room()  # before the session's step begins: a 429 leaves it as it was
         planned = _begin_act(session, body, obs)

@@ -24,6 +24,11 @@ Dynamic batching as inference servers do it, in front of `Executor` (executor.py
   `window_s` ago on this network that have not asked again. A lone client is a returner only
   until its next request, so it never waits; N clients acting in lockstep are served by one
   forward as soon as the last of them is back.
+- A caller that is alone may skip the batcher: `claim_inline` says whether nothing is queued,
+  held or being served and no *other* caller of the same network asked within `alone_s`; then
+  the caller runs `executor.act` itself. A lone client thus pays no hand-off to the worker
+  thread (measured: 0.76x the unbatched req/s on Video Pinball at one client over HTTP), while
+  two or more active callers go through the batcher as before.
 - If the stacked forward raises, each request of the group is run alone, so only a request
   whose own forward fails gets the error.
 - The queue is bounded (`max_queue`): `submit` raises `QueueFullError` (the service's 429).
@@ -59,6 +64,7 @@ from hybrid_agent.executor.executor import ActResult, PreparedAct, forward
 log = logging.getLogger(__name__)
 MAX_BATCH_LIMIT = 1024
 MAX_WINDOW_S = 0.05
+MAX_ALONE_S = 1.0
 _Key = tuple[int, tuple[int, ...], str]  # id(network), obs shape, obs dtype
 
 
@@ -122,6 +128,28 @@ class Returners:
         return min(times) if times else None
 
 
+class Activity:
+    """When each caller last asked, by network: who is alone. Times are passed in (pure logic).
+
+    A caller is *active* for `alone_s` after it last asked; one with no other active caller of
+    its network is alone. Callers inactive for longer are forgotten, so this stays as small as
+    the number of recent callers."""
+
+    def __init__(self, alone_s: float) -> None:
+        self.alone_s = alone_s
+        self._asked: dict[int, tuple[Hashable, float]] = {}
+
+    def asked(self, caller: int, network: Hashable, at: float) -> None:
+        self._asked[caller] = (network, at)
+
+    def alone(self, caller: int, network: Hashable, now: float) -> bool:
+        """Whether no caller but `caller` asked for `network` within `alone_s` before `now`."""
+        stale = [c for c, (_, at) in self._asked.items() if at + self.alone_s <= now]
+        for other in stale:
+            del self._asked[other]
+        return all(c == caller for c, (n, _) in self._asked.items() if n == network)
+
+
 class ActBatcher:
     """Batches `Executor.act` calls of many callers into one forward per network."""
 
@@ -131,10 +159,13 @@ class ActBatcher:
         max_batch: int = 32,
         window_s: float = 0.002,
         max_queue: int = 1024,
+        alone_s: float = 0.02,
         on_batch: Callable[[int, float], None] | None = None,
         name: str = "act-batcher",
     ) -> None:
-        """`on_batch(size, forward_seconds)` is called by the worker after each forward (for
+        """`alone_s`: how long after another caller of the same network last asked a caller
+        still counts as not alone (`claim_inline`); 0 = never alone, every act is batched.
+        `on_batch(size, forward_seconds)` is called by the worker after each forward (for
         metrics; it must not block)."""
         if not 1 <= max_batch <= MAX_BATCH_LIMIT:
             raise ValueError(
@@ -147,6 +178,11 @@ class ActBatcher:
             )
         if max_queue < 1:
             raise ValueError(f"max_queue: must be >= 1, got {max_queue}")
+        if not 0.0 <= alone_s <= MAX_ALONE_S:
+            raise ValueError(
+                f"alone_s: must be in [0, {MAX_ALONE_S}] seconds (0 = every act is batched; "
+                f"tens of ms is typical), got {alone_s}"
+            )
         self.max_batch = int(max_batch)
         self.window_s = float(window_s)
         self.max_queue = int(max_queue)
@@ -154,9 +190,12 @@ class ActBatcher:
         self._queue: deque[_Request] = deque()
         self._counts: dict[_Key, int] = {}
         self._returners = Returners(self.window_s)
+        self.alone_s = float(alone_s)
+        self._activity = Activity(self.alone_s)
         self._cond = threading.Condition()
         self._closed = False
         self._holds = 0
+        self._serving = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -194,6 +233,7 @@ class ActBatcher:
             self._queue.append(request)
             self._counts[key] = self._counts.get(key, 0) + 1
             self._returners.returned(id(executor))
+            self._activity.asked(id(executor), key[0], request.arrived)
             self._cond.notify()
         return request.future
 
@@ -213,6 +253,22 @@ class ActBatcher:
             executor, obs, strategy, explore, temperature=temperature, features=features
         )
         return await asyncio.wrap_future(future)
+
+    def claim_inline(self, executor: BatchedActor, network: nn.Module) -> bool:
+        """Whether `executor`'s caller should run this act's forward itself (`executor.act`)
+        instead of submitting it: the batcher is open, not held, has nothing queued or in
+        flight, and no other caller of `network` asked within `alone_s`. Counts as this
+        caller asking (a caller that acts inline is still seen by the others). Advisory: an
+        inline act gives the answer a batched one would, so a race costs only the batch."""
+        with self._cond:
+            now = time.monotonic()
+            alone = (
+                self.alone_s > 0.0
+                and not (self._closed or self._holds or self._queue or self._serving)
+                and self._activity.alone(id(executor), id(network), now)
+            )
+            self._activity.asked(id(executor), id(network), now)
+            return alone
 
     def ensure_room(self) -> None:
         """Raise `QueueFullError` if a request submitted now would be refused: a caller whose
@@ -276,9 +332,10 @@ class ActBatcher:
         while True:
             with self._cond:
                 batch = self._next_batch()
+                self._serving = batch is not None
             if batch is None:
                 return
-            self._serve(batch)
+            self._serve(batch)  # clears `_serving` before it answers
 
     def _next_batch(self) -> list[_Request] | None:
         """Wait (holding the lock) until a group is due; take it. None once closed."""
@@ -348,6 +405,7 @@ class ActBatcher:
             now = time.monotonic()
             for request in batch:
                 self._returners.answered(id(request.actor), request.key, now)
+            self._serving = False  # likewise: a lone caller back at once may act inline
         for request, outcome in zip(live, outcomes, strict=True):
             if isinstance(outcome, BaseException):
                 request.future.set_exception(outcome)
