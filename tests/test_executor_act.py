@@ -46,7 +46,9 @@ def test_no_strategy_is_plain_greedy() -> None:
         result = executor.act(obs)
         assert result.action == int(np.argmax(result.q_values))
         assert not result.explored and result.epsilon == 0.0 and result.skill == "default"
-        np.testing.assert_allclose(result.q_values, obs @ weight, rtol=1e-5)
+        # torch and numpy may sum the 3 float32 products in another order (FMA, AVX-512 kernels):
+        # an absolute floor keeps a Q-value near 0 from failing on its last bit.
+        np.testing.assert_allclose(result.q_values, obs @ weight, rtol=1e-5, atol=1e-6)
 
 
 def test_explore_without_strategy_is_epsilon_greedy() -> None:
@@ -220,7 +222,7 @@ def test_batch_matches_single_observations() -> None:
     actions, q = executor.act_batch(batch, strategy)
     single = [executor.act(obs, strategy) for obs in batch]
     assert actions.tolist() == [r.action for r in single]
-    np.testing.assert_allclose(q, np.stack([r.q_values for r in single]), rtol=1e-5)
+    np.testing.assert_allclose(q, np.stack([r.q_values for r in single]), rtol=1e-5, atol=1e-6)
 
 
 def test_same_seed_same_decisions() -> None:
