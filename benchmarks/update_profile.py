@@ -8,13 +8,19 @@ update does not depend on the pixels), in one process:
 
 - a `torch.profiler` table of the top ops by self CPU time over `--updates` updates, and the
   share of the convolutions and matrix products (what no overhead cut can shrink);
+- each layer's cost on its own (forward, and forward + backward, batch as the update's, on
+  the activations of random frames), and what they add up to: an update computes three
+  forwards (the loss's, the target's and the Double-DQN chooser's) and one backward, SB3's DQN
+  one forward less, so `sb3_arithmetic_ratio` = (2 forwards + backward) / (3 forwards +
+  backward) is the share of our update's arithmetic that SB3's does (heads, loss and
+  optimizer left out: they are a few per cent);
 - an interleaved A/B of `eager` against `compiled` (both networks under `torch.compile`,
   inductor on CPU): `--rounds` rounds of `--updates` updates each side, medians, and the time of
   the compiled side's first update (compilation included).
 
 Interleaving makes the ratio hold up on a busy machine; the milliseconds do not. The JSON last
-line has the op shares, the medians, `compiled_ratio` (compiled / eager ms, < 1 is faster) and
-`first_compiled_update_s`.
+line has the op shares, the layer costs and their sums, the medians, `compiled_ratio`
+(compiled / eager ms, < 1 is faster) and `first_compiled_update_s`.
 """
 
 from __future__ import annotations
@@ -107,6 +113,67 @@ def profile_ops(update: Any, batches: list[Any]) -> list[dict[str, Any]]:
     return [{"op": e.key, "share": e.self_cpu_time_total / total, "calls": e.count} for e in events]
 
 
+def _ms_per_call(fn: Any, calls: int, rounds: int = 3) -> float:
+    """Best of `rounds` means over `calls` calls (after 3 warm-up calls): the layer's cost
+    with the least interference from the rest of the machine."""
+    for _ in range(3):
+        fn()
+    best = float("inf")
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        best = min(best, (time.perf_counter() - start) / calls * 1e3)
+    return best
+
+
+def layer_costs(network: Any, batch_size: int, *, mixed: bool, calls: int) -> list[dict[str, Any]]:
+    """ms of each convolution and hidden layer of `network`: forward alone, and forward +
+    backward (weight gradients; the input's gradient too, except for the first layer, whose
+    input is the frames), at `batch_size`, in the precision the update computes it in (the
+    torso under bf16 autocast when the network has it, the hidden layers under `mixed`)."""
+    import torch
+    from torch import nn
+
+    frames = torch.randint(0, 256, (batch_size, *network.obs_shape), dtype=torch.uint8)
+    x = network._scaled(frames)
+    stages = [(m, network.bf16) for m in network.torso] + [(m, mixed) for m in network.body]
+    rows: list[dict[str, Any]] = []
+    for module, bf16 in stages:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            if isinstance(module, (nn.Conv2d, nn.Linear)):
+                inp = x.detach().requires_grad_(bool(rows))
+
+                def forward(module: Any = module, inp: Any = inp) -> Any:
+                    with torch.no_grad():
+                        return module(inp)
+
+                def forward_backward(module: Any = module, inp: Any = inp) -> None:
+                    module(inp).float().sum().backward()
+
+                fwd = _ms_per_call(forward, calls)
+                both = _ms_per_call(forward_backward, calls)
+                name = f"{type(module).__name__} {tuple(module.weight.shape)}"
+                rows.append({"layer": name, "forward_ms": fwd, "forward_backward_ms": both})
+            with torch.no_grad():
+                x = module(x)
+    return rows
+
+
+def arithmetic(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """One forward, one backward, and our update's and SB3's sums of them."""
+    forward = sum(r["forward_ms"] for r in rows)
+    backward = sum(r["forward_backward_ms"] - r["forward_ms"] for r in rows)
+    ours, sb3 = 3 * forward + backward, 2 * forward + backward
+    return {
+        "forward_ms": forward,
+        "backward_ms": backward,
+        "ours_layers_ms": ours,
+        "sb3_layers_ms": sb3,
+        "sb3_arithmetic_ratio": sb3 / ours,
+    }
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     set_threads(args.threads)
@@ -132,6 +199,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         [[o["op"], f"{o['share']:.1%}", o["calls"]] for o in ops[:12]],
     )
     print(f"convolutions + matrix products: {compute:.1%} of self CPU time")
+    layers = layer_costs(
+        eager.online, config.batch_size, mixed=eager.mixed_precision, calls=args.updates * 3
+    )
+    sums = arithmetic(layers)
+    print_table(
+        f"each layer alone (batch {config.batch_size})",
+        ["layer", "forward ms", "forward + backward ms"],
+        [
+            [r["layer"], round(r["forward_ms"], 2), round(r["forward_backward_ms"], 2)]
+            for r in layers
+        ],
+    )
+    print(
+        f"one forward {sums['forward_ms']:.2f} ms, one backward {sums['backward_ms']:.2f} ms: "
+        f"our update's layers (3 forwards + backward) {sums['ours_layers_ms']:.1f} ms, "
+        f"SB3's (2 forwards + backward) {sums['sb3_layers_ms']:.1f} ms = "
+        f"{sums['sb3_arithmetic_ratio']:.2f} of ours"
+    )
 
     result: dict[str, Any] = {
         "benchmark": "update_profile",
@@ -142,6 +227,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "config_overrides": list(args.set),
         "top_ops": ops[:12],
         "compute_share": compute,
+        "layers": layers,
+        **sums,
     }
     if not args.no_compile:
         compiled = _update(config, obs_shape, n_actions)
