@@ -149,6 +149,10 @@ def layer_costs(network: Any, batch_size: int, *, mixed: bool, calls: int) -> li
                         return module(inp)
 
                 def forward_backward(module: Any = module, inp: Any = inp) -> None:
+                    # Fresh gradients, as the update's zero_grad(set_to_none=True) leaves them:
+                    # accumulating into old ones would add a pass over the weights per call.
+                    module.zero_grad(set_to_none=True)
+                    inp.grad = None
                     module(inp).float().sum().backward()
 
                 fwd = _ms_per_call(forward, calls)
