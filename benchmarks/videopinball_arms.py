@@ -17,6 +17,12 @@ reset with seed 1,000,000 + *i*, raw game score:
 - ``hierarchical_orders``: as ``hierarchical``, but the planner is not told, so its rules come
   at full strength (+1 biases, random launch) even where the executor learned them.
 
+The planner's strategies carry its ``lookahead`` (``Strategy.lookahead``: while the ball is low,
+the executor's action is first tried on a copy of the game and replaced where the copy loses
+the ball); ``--no-lookahead`` plays the planned arms without it (the rules alone, as measured
+before lookahead existed). Each arm's JSON says which (``lookahead``) and, with it, what the
+checks did over all its games (``lookahead_stats``).
+
 Agent arms run through ``HybridAgent.run_episode`` (the service's own loop, planner in ``sync``
 mode every ``--every-n`` steps, rules evaluated at every step on the describer's features).
 Prints a table of mean / median / std per arm and the p-values between arms (Welch's, of the
@@ -31,6 +37,7 @@ import argparse
 import json
 import time
 from collections.abc import Sequence
+from dataclasses import asdict
 from itertools import combinations
 from pathlib import Path
 from typing import Any
@@ -86,6 +93,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="the executor's random-action rate while the flip and flippers-down rules hold "
         "(RulesPlanner(zone_epsilon=); default: the executor's own --epsilon)",
     )
+    p.add_argument(
+        "--no-lookahead",
+        dest="lookahead",
+        action="store_false",
+        help="planned arms without the planner's lookahead on a copy of the game",
+    )
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="results JSON (merged)")
     p.add_argument(
@@ -120,6 +133,7 @@ def _planner(args: argparse.Namespace) -> Any:
         "tiebreak_bias": args.tiebreak_bias,
         "flip_eta": args.flip_eta,
         "zone_epsilon": args.zone_epsilon,
+        "lookahead": args.lookahead,
     }
     return RulesPlanner(**{k: v for k, v in settings.items() if v is not None})
 
@@ -135,6 +149,7 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
     planner = _planner(args) if arm in PLANNED else None
     model: str | None = None
     told: str | None = None  # the executor_guided_by the planner is told
+    looked: dict[str, int] = {}  # LookaheadStats summed over the games
     if arm == "random":
         env = make_env(ENV_ID, seed=args.seed_base)
         returns, lengths = play_episodes(
@@ -164,7 +179,12 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
             record = agent.run_episode(env, seed=args.seed_base + i)
             returns.append(float(record.raw_return))
             lengths.append(record.length)
-            log(f"{arm} game {i}: {returns[-1]:.0f} in {lengths[-1]} steps")
+            look = record.lookahead
+            if look is not None and look.checked:
+                for key, value in asdict(look).items():
+                    looked[key] = looked.get(key, 0) + value
+            note = f" (lookahead: {look.replaced} of {look.checked} replaced)" if look else ""
+            log(f"{arm} game {i}: {returns[-1]:.0f} in {lengths[-1]} steps{note}")
         dqn.close()
     env.close()
     return {
@@ -177,6 +197,8 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         "tiebreak_bias": planner.tiebreak_bias if planner is not None and told else None,
         "flip_eta": planner.flip_eta if planner is not None else None,
         "zone_epsilon": planner.zone_epsilon if planner is not None else None,
+        "lookahead": planner.lookahead if planner is not None else None,
+        "lookahead_stats": looked or None,
         **{k: v for k, v in describe(returns).items() if k != "n"},
         "mean_length": sum(lengths) / len(lengths),
         "wall_s": round(time.perf_counter() - start, 1),

@@ -17,6 +17,7 @@ import numpy as np
 
 from hybrid_agent.contracts import STEP_ARRAYS, Cadence, EpisodeRecord, Planner, PlannerCall
 from hybrid_agent.envs import Describer, describer_for
+from hybrid_agent.envs.lookahead import ActionCheck
 from hybrid_agent.executor.executor import Executor
 from hybrid_agent.planning import Measure, PlanningLoop
 
@@ -98,7 +99,8 @@ class HybridAgent:
     planner call. ``executor_guided_by`` names the planner whose rules the executor was trained
     under (a checkpoint's ``guided_by``); the planner is told in every request's context. A
     training run leaves it None: while the executor learns, the rules must teach at full
-    strength.
+    strength. ``lookahead=False`` ignores the strategies' ``lookahead`` (the executor's action
+    is never tried on a copy of the game).
     """
 
     def __init__(
@@ -113,6 +115,7 @@ class HybridAgent:
         explore: float | None = None,
         on_call: Callable[[PlannerCall], None] | None = None,
         executor_guided_by: str | None = None,
+        lookahead: bool = True,
     ) -> None:
         self.executor = executor
         self.env_id = env_id
@@ -123,6 +126,7 @@ class HybridAgent:
         self.explore = explore
         self.on_call = on_call
         self.executor_guided_by = executor_guided_by
+        self.lookahead = lookahead
 
     @property
     def action_names(self) -> list[str]:
@@ -165,6 +169,7 @@ class HybridAgent:
         loop = self.loop()  # features every step: the record keeps them
         log = _StepLog(self.describer.feature_names)
         frames = _Frames() if record_frames else None
+        check = ActionCheck.of(env, self.action_names) if self.lookahead else None
         obs, info = env.reset(seed=seed)
         loop.begin(info, env=env, obs=obs)
         if frames is not None:
@@ -181,11 +186,14 @@ class HybridAgent:
                 result = self.executor.act(
                     obs, planned.strategy, explore=self.explore, features=planned.features
                 )
+                action = result.action
+                if check is not None and planned.strategy is not None:
+                    action = check.apply(action, planned.strategy.lookahead, planned.features)
                 hashed = obs_hash(obs)
-                obs, reward, terminated, truncated, info = env.step(result.action)
-                raw = loop.after_step(result.action, float(reward), info, obs=obs)
+                obs, reward, terminated, truncated, info = env.step(action)
+                raw = loop.after_step(action, float(reward), info, obs=obs)
                 log.add(
-                    action=int(result.action),
+                    action=int(action),
                     reward=raw,
                     shaped=float(reward),
                     lives=loop.lives if loop.lives is not None else -1,
@@ -212,4 +220,5 @@ class HybridAgent:
             planner_calls=loop.calls,
             frames=frames.frames if frames is not None else None,
             untrained_executor=untrained,
+            lookahead=check.reset_stats() if check is not None else None,
         )

@@ -47,6 +47,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "hybrid_agent.envs.families",
         "hybrid_agent.envs.fire_reset",
         "hybrid_agent.envs.life_loss",
+        "hybrid_agent.envs.lookahead",
         "hybrid_agent.envs.overrides",
         "hybrid_agent.envs.shaping",
         "hybrid_agent.executor",

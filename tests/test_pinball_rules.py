@@ -376,3 +376,15 @@ def test_a_nudge_collapse_gets_the_nudge_charge_as_its_fix() -> None:
     # A collapse onto a harmless action on an untilted table keeps the generic advice.
     other = RulesPlanner().analyze(_collapse_digest("NOOP", 0.0)).value
     assert all(s.target != "reward_spec" for s in other.suggestions)
+
+
+def test_the_strategy_asks_for_a_lookahead_while_the_ball_is_low() -> None:
+    features = dict.fromkeys(describer_for(PINBALL).feature_names, 0.0)
+    look = strategy_for(features).lookahead
+    assert look is not None
+    assert [(c.feature, c.op, c.value) for c in look.when] == [("ball_y", ">=", 140.0)]
+    assert look.probe_actions == ["UP"] and look.idle_action == "NOOP"
+    ctx = PlanningContext(env_id=PINBALL, event="periodic", features=features, action_names=NAMES)
+    assert RulesPlanner(lookahead=False).strategy(ctx).value.lookahead is None
+    # without the ball's position (an old describer) there is nothing to condition it on
+    assert strategy_for({"lives": 3.0, "frame": 0.0}).lookahead is None

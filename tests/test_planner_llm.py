@@ -207,6 +207,10 @@ def test_strategy_schema_names_the_features_and_their_ranges(openai_stub: OpenAI
     feature = rules["items"]["properties"]["when"]["items"]["properties"]["feature"]
     assert feature["enum"] == ["ball_x", "ball_y"]
     assert "ball_y in [0, 255]" in feature["description"]
+    look = next(n for n in schema["properties"]["lookahead"]["anyOf"] if n.get("type") == "object")
+    looked = look["properties"]["when"]["items"]["properties"]["feature"]
+    assert looked["enum"] == ["ball_x", "ball_y"]
+    assert looked["description"] == feature["description"]
     # The shared wire schema is untouched (a fresh copy is narrowed per request).
     plain = wire_schema(Strategy)["properties"]["rules"]["anyOf"][0]["items"]
     assert "enum" not in plain["properties"]["when"]["items"]["properties"]["feature"]

@@ -26,7 +26,12 @@ from hybrid_agent.contracts.curriculum import (
     CurriculumStage,
     OverrideValue,
 )
-from hybrid_agent.contracts.episode import STEP_ARRAYS, EpisodeRecord, StrategyChange
+from hybrid_agent.contracts.episode import (
+    STEP_ARRAYS,
+    EpisodeRecord,
+    LookaheadStats,
+    StrategyChange,
+)
 from hybrid_agent.contracts.inputs import (
     DEFAULT_TOTAL_STEPS,
     EnvFamily,
@@ -50,9 +55,13 @@ from hybrid_agent.contracts.reward import MAX_REWARD_WEIGHT, RewardSignal, Rewar
 from hybrid_agent.contracts.strategy import (
     MAX_CONDITIONS,
     MAX_RULES,
+    CompiledCondition,
     Condition,
+    Lookahead,
     Strategy,
     StrategyRule,
+    compile_conditions,
+    conditions_hold,
 )
 
 __all__ = [
@@ -65,6 +74,7 @@ __all__ = [
     "Analysis",
     "Cadence",
     "Capability",
+    "CompiledCondition",
     "Condition",
     "Curriculum",
     "CurriculumMetric",
@@ -76,6 +86,8 @@ __all__ = [
     "FeatureStats",
     "Finding",
     "FindingKind",
+    "Lookahead",
+    "LookaheadStats",
     "Name",
     "Outcome",
     "OverrideValue",
@@ -102,5 +114,7 @@ __all__ = [
     "SuggestionTarget",
     "TaskInfo",
     "answer_schema",
+    "compile_conditions",
+    "conditions_hold",
     "schema_hash",
 ]

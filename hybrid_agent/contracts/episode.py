@@ -37,6 +37,16 @@ class StrategyChange:
     latency_ms: float
 
 
+@dataclass(slots=True)
+class LookaheadStats:
+    """What a strategy's ``lookahead`` did in one episode (not stored with it)."""
+
+    checked: int = 0  # steps whose action was tried on the game copy
+    replaced: int = 0  # ... and replaced by another plan's first step
+    hopeless: int = 0  # ... where no plan kept every life (the executor's action was kept)
+    copy_steps: int = 0  # agent steps played on the copy
+
+
 @dataclass
 class EpisodeRecord:
     env_id: str
@@ -52,6 +62,7 @@ class EpisodeRecord:
     planner_calls: list[PlannerCall] = field(default_factory=list)
     frames: list[np.ndarray] | None = None  # RGB frames for a video, when recorded
     untrained_executor: bool = False
+    lookahead: LookaheadStats | None = None  # None = no step could be tried on a game copy
 
     def __post_init__(self) -> None:
         lengths = {len(v) for v in self.steps.values()} | {len(v) for v in self.features.values()}

@@ -31,9 +31,8 @@ Not thread-safe: one executor per acting thread.
 
 from __future__ import annotations
 
-import operator
 from collections import OrderedDict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,20 +41,18 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
-from hybrid_agent.contracts import Strategy, StrategyRule
+from hybrid_agent.contracts import (
+    CompiledCondition,
+    Strategy,
+    StrategyRule,
+    compile_conditions,
+    conditions_hold,
+)
 
 _PLAN_CACHE_SIZE = 64
 # Relative floor on the Q range: a +1 bias then wins strictly even where Q-values tie, at any
 # scale of Q (computed in float64, where 1e-6 of the value is far above rounding).
 BIAS_FLOOR = 1e-6
-_COMPARE: dict[str, Callable[[float, float], bool]] = {
-    "<": operator.lt,
-    "<=": operator.le,
-    ">": operator.gt,
-    ">=": operator.ge,
-    "==": operator.eq,
-    "!=": operator.ne,
-}
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,15 +81,11 @@ class _Direction:
 
 @dataclass(frozen=True, slots=True)
 class _Rule:
-    conditions: tuple[tuple[str, Callable[[float, float], bool], float], ...]
+    conditions: tuple[CompiledCondition, ...]
     direction: _Direction
 
     def holds(self, features: Mapping[str, float]) -> bool:
-        for name, compare, value in self.conditions:
-            x = features.get(name)
-            if x is None or not compare(x, value):  # NaN compares false too
-                return False
-        return True
+        return conditions_hold(self.conditions, features)
 
 
 @dataclass(frozen=True, slots=True)
@@ -357,8 +350,7 @@ class Executor:
             rule.allowed_actions if rule.allowed_actions is not None else strategy.allowed_actions,
             rule.epsilon if rule.epsilon is not None else strategy.epsilon,
         )
-        conditions = tuple((c.feature, _COMPARE[c.op], c.value) for c in rule.when)
-        return _Rule(conditions, direction)
+        return _Rule(compile_conditions(rule.when), direction)
 
     def _direction(
         self,

@@ -13,34 +13,38 @@ from hybrid_agent.contracts import PlanningContext
 from hybrid_agent.planner.checks import env_features
 
 
-def _feature_node(schema: dict[str, Any]) -> dict[str, Any] | None:
-    """The ``rules[].when[].feature`` node of a (wire) Strategy schema, if it has one."""
-    node: Any = schema.get("properties", {}).get("rules")
-    if node is None:
-        return None
-    if "anyOf" in node:  # nullable lists are anyOf [array, null] on the wire
-        node = next((n for n in node["anyOf"] if n.get("type") == "array"), None)
-    try:
-        return node["items"]["properties"]["when"]["items"]["properties"]["feature"]
-    except (KeyError, TypeError):
-        return None
+def _feature_nodes(schema: dict[str, Any]) -> list[dict[str, Any]]:
+    """The ``when[].feature`` nodes of a (wire) Strategy schema: of its rules and of its
+    lookahead, where it has them."""
+    out = []
+    for field, many in (("rules", True), ("lookahead", False)):
+        node: Any = schema.get("properties", {}).get(field)
+        if node is not None and "anyOf" in node:  # nullable on the wire: anyOf [x, null]
+            kind = "array" if many else "object"
+            node = next((n for n in node["anyOf"] if n.get("type") == kind), None)
+        try:
+            item = node["items"] if many else node
+            out.append(item["properties"]["when"]["items"]["properties"]["feature"])
+        except (KeyError, TypeError):
+            continue
+    return out
 
 
 def narrow_to_features(schema: dict[str, Any], ctx: PlanningContext) -> dict[str, Any]:
-    """``schema`` (mutated and returned) with the rule features limited to the environment's
-    (:func:`env_features`: those reported and those its describer ranges)."""
-    node = _feature_node(schema)
+    """``schema`` (mutated and returned) with the rule and lookahead features limited to the
+    environment's (:func:`env_features`: those reported and those its describer ranges)."""
     names = sorted(env_features(ctx))
-    if node is None or not names:
+    if not names:
         return schema
-    node["enum"] = names
-    node.pop("pattern", None)
     ranges = [
         f"{name} in [{low:g}, {high:g}]" for name, (low, high) in sorted(ctx.feature_ranges.items())
     ]
-    node["description"] = (
-        "A describer feature of this environment"
-        + (f"; ranges: {', '.join(ranges)}" if ranges else "")
-        + "."
-    )
+    for node in _feature_nodes(schema):
+        node["enum"] = names
+        node.pop("pattern", None)
+        node["description"] = (
+            "A describer feature of this environment"
+            + (f"; ranges: {', '.join(ranges)}" if ranges else "")
+            + "."
+        )
     return schema

@@ -37,6 +37,7 @@ from hybrid_agent.contracts import (
     Curriculum,
     CurriculumStage,
     EpisodeDigest,
+    Lookahead,
     Planned,
     PlannerCall,
     PlanningContext,
@@ -86,6 +87,13 @@ PINBALL_READY_Y = 120.0
 # steps), so the launch keeps the arms' executor epsilon of 0.05 instead of 0.5.
 PINBALL_TIEBREAK_BIAS = 0.1
 PINBALL_TIEBREAK_LAUNCH_EPSILON = 0.05
+# Where the game can be copied (Strategy.lookahead), every step with the ball this low is first
+# tried there: the executor's action for 3 steps then NOOP, 16 steps ahead (the ball falls
+# 8-12 px a step, so a drain from here shows within the horizon); when that loses the ball,
+# "wait 0-4 steps, raise both flippers (UP) for 3" is tried instead. Only the executor's choice
+# that the copy shows losing a ball is replaced (benchmarks/RESULTS.md, "Lookahead").
+PINBALL_LOOKAHEAD_Y = 140.0
+PINBALL_LOOKAHEAD = {"horizon": 16, "hold": 3, "max_wait": 4}
 
 # MountainCar: phi = weight * position. The goal is on the right, so a rising potential towards
 # it gives a dense signal; being potential-based (Ng et al. 1999) it leaves the optimal policy
@@ -127,14 +135,16 @@ class RulesPlanner:
         tiebreak_bias: float = PINBALL_TIEBREAK_BIAS,
         flip_eta: float | None = None,
         zone_epsilon: float | None = None,
+        lookahead: bool = True,
     ) -> None:
-        # All three only shape the Video Pinball rules; knobs so that benchmarks/videopinball_arms
+        # All four only shape the Video Pinball rules; knobs so that benchmarks/videopinball_arms
         # can measure them without patching. tiebreak_bias: over an executor that learned the
         # rules. flip_eta: None flips by height (PINBALL_FLIP_Y), K by steps to the flippers.
         # zone_epsilon: the executor's exploration while the ball falls to or sits near the
         # flippers (the flip and flippers-down rules); None keeps the executor's own. Measured at
         # 0 over the shipped executor: it cradles the ball on a held flipper until the step cap
-        # (12 of 27 games; benchmarks/RESULTS.md), so None is the default.
+        # (12 of 27 games; benchmarks/RESULTS.md), so None is the default. lookahead: False
+        # sends no Strategy.lookahead (the rules alone).
         if not 0.0 < tiebreak_bias <= 1.0:
             raise ValueError(
                 f"tiebreak_bias must be in (0, 1], got {tiebreak_bias}: 1 is the full-strength "
@@ -154,6 +164,7 @@ class RulesPlanner:
         self.tiebreak_bias = tiebreak_bias
         self.flip_eta = flip_eta
         self.zone_epsilon = zone_epsilon
+        self.lookahead = lookahead
 
     def strategy(self, ctx: PlanningContext) -> Planned[Strategy]:
         watch = Stopwatch()
@@ -162,6 +173,7 @@ class RulesPlanner:
             tiebreak_bias=self.tiebreak_bias,
             flip_eta=self.flip_eta,
             zone_epsilon=self.zone_epsilon,
+            lookahead=self.lookahead,
         )
         return Planned(value, self._call("strategy", watch, ctx.step))
 
@@ -197,9 +209,12 @@ def rules_strategy(
     tiebreak_bias: float,
     flip_eta: float | None,
     zone_epsilon: float | None,
+    lookahead: bool = True,
 ) -> Strategy:
     if game_of(ctx.env_id) == "VideoPinball":
-        return _pinball_strategy(ctx, tiebreak_bias, flip_eta, zone_epsilon)
+        strategy = _pinball_strategy(ctx, tiebreak_bias, flip_eta, zone_epsilon)
+        look = _pinball_lookahead(ctx) if lookahead else None
+        return strategy.model_copy(update={"lookahead": look}) if look else strategy
     if (
         family_of(ctx.env_id) == "atari"
         and ctx.event != "periodic"
@@ -301,6 +316,21 @@ def _pinball_strategy(
         rationale="Launch from the plunger, flip on the ball's side when it is low; "
         "never nudge (held nudges tilt the table)."
         + (" The executor learned these rules: they only break near-ties." if guided else ""),
+    )
+
+
+def _pinball_lookahead(ctx: PlanningContext) -> Lookahead | None:
+    """Try the executor's action on a copy of the game while the ball is low; when the copy
+    loses the ball, try raising both flippers now or a few steps later (see PINBALL_LOOKAHEAD)."""
+    known = env_features(ctx)
+    if not _known(["UP", "NOOP"], ctx.action_names) or (known and "ball_y" not in known):
+        return None
+    return Lookahead(
+        when=[Condition(feature="ball_y", op=">=", value=PINBALL_LOOKAHEAD_Y)],
+        probe_actions=["UP"],
+        idle_action="NOOP",
+        rationale="Ball low: keep the executor's action unless a copy of the game loses the ball.",
+        **PINBALL_LOOKAHEAD,
     )
 
 
