@@ -115,14 +115,17 @@ class ActionCheck:
     ) -> int:
         """:meth:`choose` on the steps where ``look``'s conditions hold on ``features``, else
         ``action`` (also when there is no lookahead)."""
-        if look is None or not conditions_hold(self.compile(look).when, features):
+        if look is None:
             return action
-        return self.choose(action, look)
+        plan = self.compile(look)
+        return self._choose(action, plan) if conditions_hold(plan.when, features) else action
 
     def choose(self, action: int, look: Lookahead) -> int:
         """The action to take instead of the executor's ``action`` (the same one when it keeps
         every life over the horizon, or when nothing does); see :class:`Lookahead`."""
-        plan = self.compile(look)
+        return self._choose(action, self.compile(look))
+
+    def _choose(self, action: int, plan: _Compiled) -> int:
         self.stats.checked += 1
         state = self._real.cloneState()
         lives = self._real.lives()
@@ -145,7 +148,7 @@ class ActionCheck:
     ) -> tuple[bool, float]:
         """Play ``prefix`` then the idle action on the copy from ``state``: whether every life
         is kept over the horizon, and the game score it made."""
-        copy = self._copy or self._load()
+        copy = self._copy if self._copy is not None else self._load()
         copy.restoreState(state)
         score = 0.0
         for t in range(plan.horizon):
