@@ -10,7 +10,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-from hybrid_agent.contracts import Name, PlannerCall, PlannerOptions, Strategy
+from hybrid_agent.contracts import LookaheadStats, Name, PlannerCall, PlannerOptions, Strategy
 from hybrid_agent.store.models_registry import MODEL_NAME
 from hybrid_agent.store.rows import EpisodeRow, ModelRow
 
@@ -105,12 +105,26 @@ class EpisodeCreate(_Request):
     epsilon: float | None = Field(
         None, ge=0.0, le=1.0, description="Exploration when the strategy sets none (0 = greedy)."
     )
+    lookahead: bool = Field(
+        True,
+        description="Apply the strategies' `lookahead` (their actions tried on a copy of the "
+        "game; Atari only). false: ignore it, so the planner steers through its rules alone.",
+    )
 
 
 class PlannerPublic(BaseModel):
     kind: str
     mode: str
     every_n: int
+
+
+class LookaheadPublic(BaseModel):
+    enabled: bool = Field(description="The request's `lookahead`.")
+    stats: LookaheadStats | None = Field(
+        description="What it did over the episode: steps checked on the copy, actions "
+        "replaced, checks no plan could save, copy steps played. Null until the episode "
+        "succeeds, and when it was off or there was no game to copy."
+    )
 
 
 class EpisodeLinks(BaseModel):
@@ -132,6 +146,7 @@ class EpisodePublic(BaseModel):
     model: str | None
     untrained: bool = Field(description="True when an untrained executor acted (no model).")
     planner: PlannerPublic
+    lookahead: LookaheadPublic
     seed: int | None
     max_steps: int | None
     record_video: bool
@@ -158,6 +173,10 @@ class EpisodePublic(BaseModel):
             model=row.model,
             untrained=row.untrained,
             planner=PlannerPublic(kind=row.planner, mode=row.planner_mode, every_n=row.every_n),
+            lookahead=LookaheadPublic(
+                enabled=row.lookahead,
+                stats=LookaheadStats(**row.lookahead_stats) if row.lookahead_stats else None,
+            ),
             seed=row.seed,
             max_steps=row.max_steps,
             record_video=row.record_video,

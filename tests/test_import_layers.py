@@ -85,6 +85,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "hybrid_agent.store.migrations.versions",
         "hybrid_agent.store.migrations.versions.0001_initial",
         "hybrid_agent.store.migrations.versions.0002_instances",
+        "hybrid_agent.store.migrations.versions.0003_episode_lookahead",
         "hybrid_agent.store.rows",
         "hybrid_agent.store.models_registry",
         "hybrid_agent.video",  # GIF encoding; asks envs only for the env family

@@ -93,9 +93,45 @@ def test_open_store_twice_is_idempotent(tmp_path: Path, database: Databases) -> 
     with again.engine.connect() as conn:
         version = conn.exec_driver_sql("SELECT version_num FROM alembic_version").scalar()
     again.close()
-    assert version == "0002"
+    assert version == "0003"
     # the SQLite file lives in the data directory; a PostgreSQL store puts none there
     assert (tmp_path / "d" / "hybrid_agent.db").is_file() == (url is None)
+
+
+def test_an_episode_stored_before_the_lookahead_columns_survives_the_upgrade(
+    tmp_path: Path, database: Databases
+) -> None:
+    from alembic import command
+    from sqlalchemy import create_engine, text
+
+    from hybrid_agent.store.db import alembic_config
+
+    data = tmp_path / "d"
+    data.mkdir()
+    url = database.url_for(data)
+    engine = create_engine(url or f"sqlite:///{data / 'hybrid_agent.db'}")
+    episode_id = "0" * 32
+    with engine.begin() as conn:
+        cfg = alembic_config(engine.url.render_as_string(hide_password=False))
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "0002")
+        conn.execute(
+            text(
+                "INSERT INTO episodes (id, created_at, status, env_id, planner, planner_mode,"
+                " every_n, record_video, spec, untrained, action_names, feature_names)"
+                " VALUES (:id, '2026-12-01 00:00:00+00:00', 'succeeded', 'CartPole-v1', 'rules',"
+                " 'sync', 10, FALSE, '{}', FALSE, '[]', '[]')"
+            ),
+            {"id": episode_id},
+        )
+    engine.dispose()
+    store = open_store(get_settings(data_dir=data, database_url=url))
+    try:
+        old = EpisodeRepository(store).get(episode_id)
+        # what it did is unknown; it ran under the default, which applies the lookahead
+        assert old is not None and old.lookahead is True and old.lookahead_stats is None
+    finally:
+        store.close()
 
 
 def test_episode_round_trip(store: Store) -> None:
@@ -299,7 +335,7 @@ def test_instances_starting_at_once_on_a_new_database_all_migrate_it(settings: S
         assert errors == [] and len(stores) == 4
         with stores[0].engine.connect() as conn:
             versions = conn.exec_driver_sql("SELECT version_num FROM alembic_version").all()
-        assert versions == [("0002",)]
+        assert versions == [("0003",)]
     finally:
         for s in stores:
             s.close()

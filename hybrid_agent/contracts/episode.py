@@ -39,7 +39,7 @@ class StrategyChange:
 
 @dataclass(slots=True)
 class LookaheadStats:
-    """What a strategy's ``lookahead`` did in one episode (not stored with it)."""
+    """What a strategy's ``lookahead`` did in one episode (stored with a served one)."""
 
     checked: int = 0  # steps whose action was tried on the game copy
     replaced: int = 0  # ... and replaced by another plan's first step

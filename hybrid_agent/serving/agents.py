@@ -27,10 +27,12 @@ def served_agent(
     *,
     seed: int,
     explore: float | None,
+    lookahead: bool = True,
     on_call: Callable[[PlannerCall], None] | None = None,
 ) -> HybridAgent:
     """``model``'s executor (its own RNG, seeded ``seed``) under the planner ``options`` ask for
-    (None: the executor acts alone). Release it with :func:`close_agent`."""
+    (None: the executor acts alone); ``lookahead=False`` ignores the strategies' lookahead.
+    Release it with :func:`close_agent`."""
     planner = (
         make_planner(settings.planner, kind=options.kind, cache_dir=settings.planner_cache_dir)
         if options is not None
@@ -42,6 +44,7 @@ def served_agent(
         planner=planner,
         cadence=served_cadence(options, settings.planner),
         explore=explore,
+        lookahead=lookahead,
         on_call=on_call,
         executor_guided_by=model.guided_by,
     )

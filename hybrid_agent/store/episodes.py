@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import socket
 import uuid
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -159,6 +159,7 @@ class EpisodeRepository:
                 row.shaped_return = record.shaped_return
                 row.length = record.length
                 row.lives_lost = record.lives_lost
+                row.lookahead_stats = asdict(record.lookahead) if record.lookahead is not None else None
                 row.terminated = record.terminated
                 row.truncated = record.truncated
                 row.untrained = record.untrained_executor

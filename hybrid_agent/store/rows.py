@@ -25,6 +25,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    true,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -102,6 +103,9 @@ class EpisodeRow(Base):
     planner: Mapped[str] = mapped_column(String(16))
     planner_mode: Mapped[str] = mapped_column(String(8))
     every_n: Mapped[int]
+    lookahead: Mapped[bool] = mapped_column(
+        Boolean, default=True, server_default=true(), doc="whether strategies' lookahead applied"
+    )
     seed: Mapped[int | None]
     max_steps: Mapped[int | None]
     record_video: Mapped[bool] = mapped_column(Boolean, default=False)
@@ -112,6 +116,9 @@ class EpisodeRow(Base):
     shaped_return: Mapped[float | None] = mapped_column(Float)
     length: Mapped[int | None]
     lives_lost: Mapped[int | None]
+    lookahead_stats: Mapped[dict[str, Any] | None] = mapped_column(
+        doc="LookaheadStats of the episode; null when it was off or nothing could be copied"
+    )
     terminated: Mapped[bool | None] = mapped_column(Boolean)
     truncated: Mapped[bool | None] = mapped_column(Boolean)
     action_names: Mapped[list[Any]] = mapped_column(default=list)

@@ -20,11 +20,19 @@
     return e;
   }
 
+  function lookahead(l) {
+    if (!l.enabled) return "off";
+    const s = l.stats;
+    if (!s) return "on";
+    return `on: ${fmtNum(s.checked)} steps checked, ${fmtNum(s.replaced)} replaced, ${fmtNum(s.hopeless)} hopeless`;
+  }
+
   function summarize(e) {
     $("#page-title").textContent = `Episode ${e.id.slice(0, 8)} · ${e.env_id}`;
     dl($("#summary"), [
       ["Status", badge(e.status)], ["Env", e.env_id], ["Model", e.model || "untrained"],
       ["Planner", `${e.planner.kind}, ${e.planner.mode}, every ${e.planner.every_n}`],
+      ["Lookahead", lookahead(e.lookahead)],
       ["Seed", fmtNum(e.seed)], ["Raw return", fmtNum(e.raw_return)], ["Shaped return", fmtNum(e.shaped_return)],
       ["Length", fmtNum(e.length)], ["Lives lost", fmtNum(e.lives_lost)],
       ["Ended", e.terminated ? "terminated" : e.truncated ? "truncated" : "–"],
