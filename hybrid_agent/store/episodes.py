@@ -159,7 +159,8 @@ class EpisodeRepository:
                 row.shaped_return = record.shaped_return
                 row.length = record.length
                 row.lives_lost = record.lives_lost
-                row.lookahead_stats = asdict(record.lookahead) if record.lookahead is not None else None
+                look = record.lookahead
+                row.lookahead_stats = asdict(look) if look is not None else None
                 row.terminated = record.terminated
                 row.truncated = record.truncated
                 row.untrained = record.untrained_executor
