@@ -100,7 +100,9 @@ class HybridAgent:
     under (a checkpoint's ``guided_by``); the planner is told in every request's context. A
     training run leaves it None: while the executor learns, the rules must teach at full
     strength. ``lookahead=False`` ignores the strategies' ``lookahead`` (the executor's action
-    is never tried on a copy of the game).
+    is never tried on a copy of the game). ``lookahead_values=True`` lets the executor's values
+    (where they are in game score) choose among the plans that keep every life (see
+    :mod:`hybrid_agent.envs.lookahead`).
     """
 
     def __init__(
@@ -116,6 +118,7 @@ class HybridAgent:
         on_call: Callable[[PlannerCall], None] | None = None,
         executor_guided_by: str | None = None,
         lookahead: bool = True,
+        lookahead_values: bool = False,
     ) -> None:
         self.executor = executor
         self.env_id = env_id
@@ -127,6 +130,7 @@ class HybridAgent:
         self.on_call = on_call
         self.executor_guided_by = executor_guided_by
         self.lookahead = lookahead
+        self.lookahead_values = lookahead_values
 
     @property
     def action_names(self) -> list[str]:
@@ -149,6 +153,14 @@ class HybridAgent:
             executor_guided_by=self.executor_guided_by,
         )
 
+    def _check(self, env: gym.Env[Any, Any]) -> ActionCheck | None:
+        units = self.executor.score_units if self.lookahead_values else None
+        if units is None:
+            return ActionCheck.of(env, self.action_names)
+        return ActionCheck.of(
+            env, self.action_names, values=self.executor.state_values, gamma=units.gamma
+        )
+
     def run_episode(
         self,
         env: gym.Env[Any, Any],
@@ -169,7 +181,7 @@ class HybridAgent:
         loop = self.loop()  # features every step: the record keeps them
         log = _StepLog(self.describer.feature_names)
         frames = _Frames() if record_frames else None
-        check = ActionCheck.of(env, self.action_names) if self.lookahead else None
+        check = self._check(env) if self.lookahead else None
         obs, info = env.reset(seed=seed)
         loop.begin(info, env=env, obs=obs)
         if frames is not None:

@@ -186,3 +186,74 @@ def test_run_episode_applies_the_planners_lookahead_and_reports_it() -> None:
     assert all(c.strategy.lookahead is not None for c in records[True].strategies)
     assert RulesPlanner(lookahead=False).name == "rules"
     dqn.close()
+
+
+# ---------------------------------------------------------------------------- the executor's values
+
+
+def _at_the_drain(env: object) -> None:
+    """The deterministic game of LAUNCH then NOOP, up to a step whose NOOP the copy sees lose
+    the ball (within 16 steps) while other plans keep it."""
+    _launch_then_noop(env, DRAIN_STEP - 10)
+
+
+def test_a_plans_leaf_is_the_observation_the_real_game_gives() -> None:
+    env, names = _deterministic_pinball()
+    check = ActionCheck(env, names, values=lambda obs: np.zeros(len(obs)))  # type: ignore[arg-type]
+    env.reset(seed=0)  # type: ignore[attr-defined]
+    for a in LAUNCH:
+        env.step(a)  # type: ignore[attr-defined]
+    plan = check.compile(_look(horizon=8))
+    ale = env.unwrapped.ale  # type: ignore[attr-defined]
+    tried = check._try(ale.cloneState(), ale.lives(), (UP, UP, UP), plan, leaf=True)
+    score = 0.0
+    for a in (UP, UP, UP) + (NOOP,) * 5:  # the same plan, in the real game (sticky actions off)
+        obs, reward, *_ = env.step(a)  # type: ignore[attr-defined]
+        score += float(reward)
+    assert tried.kept and tried.score == score
+    assert tried.leaf is not None and tried.leaf.dtype == np.uint8
+    assert np.array_equal(tried.leaf, np.asarray(obs))
+
+
+def test_the_executors_values_choose_among_the_plans_that_keep_the_ball() -> None:
+    env, names = _deterministic_pinball()
+    look = _look()
+    plain = ActionCheck(env, names)  # type: ignore[arg-type]
+    _at_the_drain(env)
+    # NOOP loses the ball here. Of the plans that keep it, flipping at once (UP) scores less
+    # over the horizon than waiting, so the score alone waits (measured: 200 against 1,200).
+    assert plain.choose(NOOP, look) == NOOP
+    assert plain.stats.hopeless == 0 and plain.stats.copy_steps > look.horizon
+
+    seen: list[np.ndarray] = []
+
+    def first_is_best(obs: np.ndarray) -> np.ndarray:
+        seen.append(obs)
+        worth = np.zeros(len(obs))
+        worth[0] = 1e9  # the first plan that keeps the ball is worth most after the horizon
+        return worth
+
+    valued = ActionCheck(env, names, values=first_is_best)  # type: ignore[arg-type]
+    _at_the_drain(env)
+    assert valued.choose(NOOP, look) == UP
+    plan = valued.compile(look)
+    ale = env.unwrapped.ale  # type: ignore[attr-defined]
+    state, lives = ale.cloneState(), ale.lives()
+    kept = [p for p in plan.plans if valued._try(state, lives, p, plan, leaf=False).kept]
+    assert kept[0][0] == UP and len(kept) >= 2
+    assert len(seen) == 1 and seen[0].shape == (len(kept), 4, 84, 84)  # one batch, kept only
+    assert (valued.stats.valued, valued.stats.replaced) == (1, 1)
+    # equal values leave the choice to the (discounted) score
+    flat = ActionCheck(env, names, values=lambda obs: np.zeros(len(obs)))  # type: ignore[arg-type]
+    _at_the_drain(env)
+    assert flat.choose(NOOP, look) == NOOP
+
+
+def test_values_need_make_envs_observations() -> None:
+    env = make_env(VP, seed=0, nudge=0)
+    from gymnasium.wrappers import FlattenObservation
+
+    flat = FlattenObservation(env)
+    with pytest.raises(ValueError, match="make_env's observations"):
+        ActionCheck(flat, ["NOOP"] * 6, values=lambda obs: np.zeros(len(obs)))
+    assert ActionCheck(flat, [str(i) for i in range(6)]) is not None  # no values: any shape

@@ -73,7 +73,13 @@ def test_video_pinball_plays_with_the_trained_executor_by_default(
     if planner is None:
         # The executor alone: no planner, no strategies, so nothing to look ahead for.
         assert e["planner"]["kind"] == "none" and strategies == []
-        assert look["stats"] == {"checked": 0, "replaced": 0, "hopeless": 0, "copy_steps": 0}
+        assert look["stats"] == {
+            "checked": 0,
+            "replaced": 0,
+            "hopeless": 0,
+            "copy_steps": 0,
+            "valued": 0,
+        }
     else:
         assert strategies and strategies[0]["strategy"]["rules"]
         # The planner was told the executor learned its rules: they come as tie-breakers.

@@ -6,6 +6,13 @@ random generator is not copied: what the copy plays changes nothing in the real 
 cannot foresee the real game's sticky actions (25% in v5), so a try is a model of what follows,
 not a replay of it. The real game's state is cloned once per checked step.
 
+Where the executor's values are in game score (``values``), the plans that keep every life are
+told apart by what they score *and* what the executor expects after them: the discounted score
+over the horizon plus ``gamma^horizon`` times the executor's value of the state each plan ends in,
+seen as the executor would see it (the copy's last frames, preprocessed as ``make_env`` does).
+The copy sees only ``horizon`` steps; the executor has learned what follows them. Over an
+untrained executor the values are near zero and the choice is the score's, as without them.
+
 Only environments made by ``make_env`` for the atari family have a copy (:meth:`ActionCheck.of`
 answers None for any other); a client-side session has no game to copy at all.
 """
@@ -14,9 +21,10 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
+import numpy as np
 
 from hybrid_agent.contracts import (
     CompiledCondition,
@@ -25,8 +33,24 @@ from hybrid_agent.contracts import (
     compile_conditions,
     conditions_hold,
 )
+from hybrid_agent.envs.factory import FRAME_SKIP, FRAME_STACK, SCREEN_SIZE
 
-FRAME_SKIP = 4  # as make_env's AtariPreprocessing: one agent step is 4 emulator frames
+
+class StateValues(Protocol):
+    """What states are worth from now on, in game score: ``(B, *obs_shape) -> (B,)``, as
+    ``Executor.state_values`` answers."""
+
+    def __call__(self, obs: np.ndarray, /) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, slots=True)
+class _Tried:
+    """One plan played on the copy."""
+
+    kept: bool  # every life kept over the horizon
+    score: float  # game score over the horizon
+    discounted: float  # ... discounted by gamma per step
+    leaf: np.ndarray | None  # the observation the plan ends in (only when valued)
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,7 +67,16 @@ class _Compiled:
 class ActionCheck:
     """Tries actions on a copy of ``env``'s game, as a :class:`Lookahead` says."""
 
-    def __init__(self, env: gym.Env[Any, Any], action_names: Sequence[str]) -> None:
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        action_names: Sequence[str],
+        *,
+        values: StateValues | None = None,
+        gamma: float = 0.99,
+    ) -> None:
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma: must be in [0, 1], got {gamma}")
         game: Any = env.unwrapped
         if not hasattr(game, "ale") or not hasattr(game, "_action_set"):
             raise ValueError(f"{game!r} is not an ALE game: nothing to copy")
@@ -64,17 +97,29 @@ class ActionCheck:
                 a = w.action(a)
             ale_actions.append(game._action_set[int(a)])
         self._ale_actions = ale_actions
+        self._values = values
+        self._gamma = float(gamma)
+        shape = getattr(env.observation_space, "shape", None)
+        if values is not None and shape != (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE):
+            raise ValueError(f"values: need make_env's observations, this env's are {shape}")
         self._copy: Any = None  # the second ALE, loaded on first use
         self._compiled: dict[int, tuple[Lookahead, _Compiled]] = {}
         self.stats = LookaheadStats()
 
     @classmethod
-    def of(cls, env: gym.Env[Any, Any], action_names: Sequence[str]) -> ActionCheck | None:
+    def of(
+        cls,
+        env: gym.Env[Any, Any],
+        action_names: Sequence[str],
+        *,
+        values: StateValues | None = None,
+        gamma: float = 0.99,
+    ) -> ActionCheck | None:
         """A check for ``env``, or None when its game cannot be copied (not an ALE game)."""
-        try:
-            return cls(env, action_names)
-        except ValueError:
+        game = env.unwrapped
+        if not hasattr(game, "ale") or not hasattr(game, "_action_set"):
             return None
+        return cls(env, action_names, values=values, gamma=gamma)
 
     def reset_stats(self) -> LookaheadStats:
         """This episode's counts so far; the next ones start from zero."""
@@ -129,36 +174,55 @@ class ActionCheck:
         self.stats.checked += 1
         state = self._real.cloneState()
         lives = self._real.lives()
-        if self._keeps(state, lives, (action,) * plan.hold, plan)[0]:
+        if self._try(state, lives, (action,) * plan.hold, plan, leaf=False).kept:
             return action
-        best: tuple[float, int] | None = None
-        for tried in plan.plans:
-            kept, score = self._keeps(state, lives, tried, plan)
-            if kept and (best is None or score > best[0]):
-                best = (score, tried[0] if tried else plan.idle)
-        if best is None:
+        # the leaf frames need a full stack inside the horizon
+        valued = self._values is not None and plan.horizon >= FRAME_STACK
+        kept = [
+            (tried[0] if tried else plan.idle, t)
+            for tried in plan.plans
+            if (t := self._try(state, lives, tried, plan, leaf=valued)).kept
+        ]
+        if not kept:
             self.stats.hopeless += 1
             return action
-        if best[1] != action:
+        if valued and len(kept) > 1:
+            assert self._values is not None
+            after = self._values(np.stack([t.leaf for _, t in kept if t.leaf is not None]))
+            worth = [
+                t.discounted + self._gamma**plan.horizon * float(v)
+                for (_, t), v in zip(kept, after, strict=True)
+            ]
+            self.stats.valued += 1
+        else:
+            worth = [t.score for _, t in kept]
+        chosen = kept[int(np.argmax(worth))][0]  # the earliest plan on a tie
+        if chosen != action:
             self.stats.replaced += 1
-        return best[1]
+        return chosen
 
-    def _keeps(
-        self, state: Any, lives: int, prefix: tuple[int, ...], plan: _Compiled
-    ) -> tuple[bool, float]:
-        """Play ``prefix`` then the idle action on the copy from ``state``: whether every life
-        is kept over the horizon, and the game score it made."""
+    def _try(
+        self, state: Any, lives: int, prefix: tuple[int, ...], plan: _Compiled, *, leaf: bool
+    ) -> _Tried:
+        """Play ``prefix`` then the idle action on the copy from ``state``."""
         copy = self._copy if self._copy is not None else self._load()
         copy.restoreState(state)
-        score = 0.0
+        score = discounted = 0.0
+        frames: list[np.ndarray] = []
         for t in range(plan.horizon):
             ale_action = self._ale_actions[prefix[t] if t < len(prefix) else plan.idle]
-            for _ in range(FRAME_SKIP):
-                score += copy.act(ale_action)
+            reward = 0.0
+            grab = leaf and t >= plan.horizon - FRAME_STACK
+            for f in range(FRAME_SKIP):
+                reward += copy.act(ale_action)
+                if grab and f >= FRAME_SKIP - 2:  # AtariPreprocessing max-pools the last two
+                    frames.append(copy.getScreenGrayscale())
+            score += reward
+            discounted += self._gamma**t * reward
             self.stats.copy_steps += 1
             if copy.lives() < lives or copy.game_over():
-                return False, score
-        return True, score
+                return _Tried(False, score, discounted, None)
+        return _Tried(True, score, discounted, _stack(frames) if leaf else None)
 
     def _load(self) -> Any:
         import ale_py
@@ -180,3 +244,19 @@ class ActionCheck:
             copy.setDifficulty(difficulty)
         self._copy = copy
         return copy
+
+
+def _stack(frames: list[np.ndarray]) -> np.ndarray:
+    """The observation ``make_env`` gives after the steps whose last two frames are ``frames``:
+    each step's pair max-pooled and resized as ``AtariPreprocessing`` does, then stacked."""
+    import cv2
+
+    steps = [
+        cv2.resize(
+            np.maximum(frames[i], frames[i + 1]),
+            (SCREEN_SIZE, SCREEN_SIZE),
+            interpolation=cv2.INTER_AREA,
+        )
+        for i in range(0, len(frames), 2)
+    ]
+    return np.stack(steps).astype(np.uint8, copy=False)

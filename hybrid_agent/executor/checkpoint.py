@@ -42,6 +42,7 @@ from hybrid_agent.contracts.checkpoint import (
 from hybrid_agent.executor.config import DQNConfig
 from hybrid_agent.executor.executor import Executor
 from hybrid_agent.executor.networks import QNetwork, build_q_network
+from hybrid_agent.executor.value_transform import ScoreUnits
 
 FORMAT_VERSION = 1
 _MAX_JSON_BYTES = 4_000_000  # meta/state JSON is a few KB; refuse to parse anything huge
@@ -255,7 +256,11 @@ def load_executor(
     meta = read_meta(path)
     network = load_network(path, meta)
     executor = Executor(
-        networks={"default": network}, action_names=meta.action_names, beta=beta, seed=seed
+        networks={"default": network},
+        action_names=meta.action_names,
+        beta=beta,
+        seed=seed,
+        score_units=ScoreUnits.of(meta.config),
     )
     return executor, meta
 

@@ -54,7 +54,7 @@ from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.executor.replay import Replay, load_replay, make_replay
 from hybrid_agent.executor.strategist import Strategist
 from hybrid_agent.executor.update import DQNUpdate, UpdateStats
-from hybrid_agent.executor.value_transform import training_reward
+from hybrid_agent.executor.value_transform import ScoreUnits, training_reward
 
 _RECENT_EPISODES = 100  # window of the rollout/* means, as in SB3
 _EVAL_SEED_OFFSET = 1_000_003  # eval envs never share a seed with the training env
@@ -122,7 +122,10 @@ class DQN:
             seed=int(replay_seed),
         )
         self.executor = Executor(
-            networks={"default": self.q_net}, action_names=self.action_names, seed=int(acting_seed)
+            networks={"default": self.q_net},
+            action_names=self.action_names,
+            seed=int(acting_seed),
+            score_units=ScoreUnits.of(config),
         )
         self.num_timesteps = 0
         self.episodes = 0
