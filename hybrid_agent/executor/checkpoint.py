@@ -260,7 +260,7 @@ def load_executor(
         action_names=meta.action_names,
         beta=beta,
         seed=seed,
-        score_units=ScoreUnits.of(meta.config),
+        score_units=ScoreUnits.of(meta.config, meta.reward_spec),
     )
     return executor, meta
 

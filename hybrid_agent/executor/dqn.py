@@ -125,7 +125,7 @@ class DQN:
             networks={"default": self.q_net},
             action_names=self.action_names,
             seed=int(acting_seed),
-            score_units=ScoreUnits.of(config),
+            score_units=ScoreUnits.of(config, self.reward_spec),
         )
         self.num_timesteps = 0
         self.episodes = 0
@@ -279,6 +279,7 @@ class DQN:
         new_env = self._make_env(overrides, spec)  # validates before anything is replaced
         self.env.close()
         self.env, self.env_overrides, self.reward_spec = new_env, overrides, spec
+        self.executor.score_units = ScoreUnits.of(self.config, spec)
         self.epsilon_floor = epsilon
         self._close_eval_envs()
         self._obs = None

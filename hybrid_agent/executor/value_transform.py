@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 if TYPE_CHECKING:
+    from hybrid_agent.contracts import RewardSpec
     from hybrid_agent.executor.config import DQNConfig
 
 DEFAULT_RESCALE_EPS = 1e-3  # the paper's epsilon
@@ -50,7 +51,7 @@ class ScoreUnits:
     """How to read a network's Q-values as discounted game score (what a lookahead on a copy of
     the game adds to the score it saw, for what follows its horizon).
 
-    Only a config whose training reward is the game score (scaled, perhaps rescaled by ``h``)
+    Only a network whose training reward was the game score (scaled, perhaps rescaled by ``h``)
     has such units: :meth:`of` answers None where rewards were clipped or shaped.
     """
 
@@ -59,8 +60,12 @@ class ScoreUnits:
     rescale_eps: float | None = None  # None: the network learned Q itself, not h(Q)
 
     @classmethod
-    def of(cls, config: DQNConfig) -> ScoreUnits | None:
-        if config.reward_clip is not None or config.reward_spec is not None:
+    def of(cls, config: DQNConfig, reward_spec: RewardSpec | None = None) -> ScoreUnits | None:
+        """The units of a network trained under ``config`` and ``reward_spec`` (the shaping it
+        was trained with, where a run or a checkpoint's metadata names one; else the config's)."""
+        spec = reward_spec if reward_spec is not None else config.reward_spec
+        shaped = spec is not None and (bool(spec.terms) or spec.clip is not None)
+        if config.reward_clip is not None or shaped:
             return None
         return cls(
             gamma=config.gamma,

@@ -201,7 +201,7 @@ class ExecutorCache:
                         k: v for k, v in meta.env_overrides.items() if k in SPACE_OVERRIDES
                     },
                     guided_by=meta.guided_by,
-                    score_units=ScoreUnits.of(meta.config),
+                    score_units=ScoreUnits.of(meta.config, meta.reward_spec),
                 )
                 self._loaded[key] = loaded
             return loaded
