@@ -257,3 +257,70 @@ def test_values_need_make_envs_observations() -> None:
     with pytest.raises(ValueError, match="make_env's observations"):
         ActionCheck(flat, ["NOOP"] * 6, values=lambda obs: np.zeros(len(obs)))
     assert ActionCheck(flat, [str(i) for i in range(6)]) is not None  # no values: any shape
+
+
+# ---------------------------------------------------------------------------- in training
+
+
+def _pinball_dqn(train_lookahead: bool) -> object:
+    from hybrid_agent.executor import DQN, load_config
+
+    config = load_config(
+        {
+            "preset": "videopinball",
+            "buffer_size": 2_000,
+            "learning_starts": 10_000,  # no update: only what is stored matters here
+            "guide_margin": 0.8,
+            "train_lookahead": train_lookahead,
+        }
+    )
+    return DQN(config=config, env_id=VP, seed=0, env_overrides={"nudge": 0})
+
+
+def _learn(dqn: object, steps: int) -> None:
+    from hybrid_agent.planner import RulesPlanner
+    from hybrid_agent.training.strategist import PlanningStrategist
+
+    strategist = PlanningStrategist.for_dqn(
+        dqn,  # type: ignore[arg-type]
+        RulesPlanner(),
+        cadence=Cadence(every_n=100, mode="sync"),
+    )
+    try:
+        dqn.learn(steps, strategist=strategist)  # type: ignore[attr-defined]
+    finally:
+        strategist.close()
+
+
+def test_training_can_take_and_teach_the_actions_the_copy_chooses(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # the real copy: the rules planner's lookahead is checked on the training game
+    dqn = _pinball_dqn(True)
+    _learn(dqn, 1_500)
+    stats = dqn.lookahead_stats  # type: ignore[attr-defined]
+    assert stats is not None and stats.checked > 0 and stats.copy_steps >= stats.checked
+    dqn.close()  # type: ignore[attr-defined]
+    off = _pinball_dqn(False)
+    _learn(off, 300)
+    assert off.lookahead_stats is None  # type: ignore[attr-defined]
+    off.close()  # type: ignore[attr-defined]
+
+    # what is stored: a copy that always answers RIGHT makes every checked step a RIGHT,
+    # taught as the guide; the other steps keep the executor's action and the rules' guide
+    replaced: list[int] = []
+
+    def always_right(self: ActionCheck, action: int, look: object, features: object) -> int:
+        replaced.append(action)
+        return 3  # RIGHT
+
+    monkeypatch.setattr(ActionCheck, "apply", always_right)
+    dqn = _pinball_dqn(True)
+    _learn(dqn, 600)
+    sample = dqn.replay.sample(500)  # type: ignore[attr-defined]
+    dqn.close()  # type: ignore[attr-defined]
+    assert replaced and any(a != 3 for a in replaced)
+    assert sample.guides is not None
+    assert np.all(sample.guides[sample.actions != 3] != 3)
+    assert np.all(sample.guides[sample.guides == 3] == sample.actions[sample.guides == 3])
+    assert np.mean(sample.actions == 3) > 0.5  # the strategies hold throughout training

@@ -90,6 +90,12 @@ class DQNConfig(BaseModel):
     guide_weight: float = Field(
         1.0, gt=0.0, le=100.0, description="Weight of the guide margin loss (DQfD's lambda_2)."
     )
+    train_lookahead: bool = Field(
+        False,
+        description="Apply the strategies' `lookahead` to training actions too (needs a "
+        "strategist in `learn` and an Atari env): an action the copy of the game replaces is "
+        "the one taken and stored, and the guide margin teaches it as a rule's action.",
+    )
     terminal_on_life_loss: bool = Field(
         False,
         description="A lost life ends the bootstrapped return in the replay (the env plays on): "

@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from hybrid_agent.contracts import RewardSpec, Strategy
+from hybrid_agent.contracts import LookaheadStats, RewardSpec, Strategy
 from hybrid_agent.contracts.checkpoint import (
     CHECKPOINTS_DIR,
     MODEL_FILE,
@@ -33,6 +33,7 @@ from hybrid_agent.contracts.checkpoint import (
     step_dir_name,
 )
 from hybrid_agent.envs import action_names, make_env
+from hybrid_agent.envs.lookahead import ActionCheck
 from hybrid_agent.executor.checkpoint import (
     CheckpointError,
     PathLike,
@@ -136,6 +137,8 @@ class DQN:
         self.guided_by: str | None = None
         self.last_eval_returns: list[float] | None = None
         self._obs: np.ndarray | None = None
+        self._check: ActionCheck | None = None  # train_lookahead's copy of the game
+        self._check_env: gym.Env[Any, Any] | None = None
         self._episode = [0.0, 0.0, 0]  # raw return, shaped return, length of the running one
         self._recent: deque[tuple[float, float, int]] = deque(maxlen=_RECENT_EPISODES)
         self._recent_means: tuple[float, ...] = ()  # raw return, shaped return, length
@@ -216,6 +219,11 @@ class DQN:
                 obs, strategy, explore=epsilon, temperature=temperature, features=features
             )
             action, guide = result.action, result.guide
+            if self.config.train_lookahead and strategy is not None and strategy.lookahead:
+                check = self._action_check()
+                looked = check.apply(action, strategy.lookahead, features) if check else action
+                if looked != action:  # the copy's save is taught as a rule's action would be
+                    action = guide = looked
         next_obs, reward, terminated, truncated, info = self.env.step(action)
         cfg = self.config
         stored = training_reward(float(reward), clip=cfg.reward_clip, scale=cfg.reward_scale)
@@ -238,6 +246,22 @@ class DQN:
             if strategist is not None:
                 strategist.episode_start(self.env, next_obs, start_info)
         self._obs = next_obs
+
+    def _action_check(self) -> ActionCheck | None:
+        """The copy of the training env's game (remade when a stage replaces the env; None when
+        it cannot be copied). Its counts run over the whole run: ``lookahead_stats``."""
+        if self._check_env is not self.env:
+            stats = self._check.stats if self._check is not None else None
+            self._check = ActionCheck.of(self.env, self.action_names)
+            if self._check is not None and stats is not None:
+                self._check.stats = stats
+            self._check_env = self.env
+        return self._check
+
+    @property
+    def lookahead_stats(self) -> LookaheadStats | None:
+        """What ``train_lookahead`` did in this process's training so far (None: nothing)."""
+        return self._check.stats if self._check is not None else None
 
     def _train_round(self) -> None:
         for _ in range(self.config.gradient_steps):
@@ -368,6 +392,11 @@ class DQN:
                 "rollout/ep_shaped_rew_mean": self._recent_mean(1),
                 "rollout/ep_len_mean": self._recent_mean(2),
                 "rollout/exploration_rate": epsilon,
+                **(
+                    {"rollout/lookahead_replaced": self._check.stats.replaced}
+                    if self._check is not None
+                    else {}
+                ),
                 **self._last_stats,
                 "train/n_updates": self.update.n_updates,
                 "time/fps": sps,
