@@ -64,7 +64,8 @@ RECENT = 64  # rewards shown to the planner (actions: the last `every_n`, counte
 # How the loop measures the describer's features of each observation:
 # - every_step: as each observation arrives; a describer that tracks motion across calls
 #   (ball velocity) then sees every step;
-# - on_demand: only when a request is due or the strategy's rules need them (training);
+# - on_demand: only when a request is due or the strategy's rules or lookahead need them
+#   (training);
 # - never: the caller sends them with each observation (a client-side Atari env).
 Measure = Literal["every_step", "on_demand", "never"]
 
@@ -76,7 +77,7 @@ class PlannedStep:
     step: int  # 0-based within the episode
     strategy: Strategy | None  # in force for this step; None = the executor acts alone
     source: str | None  # of the last strategy change: rules | llm | fallback:... | expired
-    features: Mapping[str, float] | None  # for the strategy's rules; None when it has none
+    features: Mapping[str, float] | None  # for its rules and lookahead; None when it has neither
 
 
 @dataclass
@@ -203,7 +204,9 @@ class PlanningLoop:
             self._apply(step, None, "expired", step, 0.0)
             current = None
         source = self.strategies[-1].source if self.strategies else None
-        features = self.features() if current is not None and current.rules else None
+        # a lookahead's conditions read the features as rules do (a strategy may have only one)
+        wanted = current is not None and (current.rules or current.lookahead is not None)
+        features = self.features() if wanted else None
         return PlannedStep(step, current, source, features)
 
     def taken(self, action: int) -> None:

@@ -16,6 +16,7 @@ from hybrid_agent import planning as planning_module
 from hybrid_agent.contracts import (
     Cadence,
     Condition,
+    Lookahead,
     Planned,
     PlannerCall,
     PlanningContext,
@@ -141,6 +142,23 @@ def test_on_demand_features_are_measured_for_requests_and_rules_only() -> None:
         assert planned.features is not None and planned.features["pole_angle"] == pytest.approx(0.3)
         loop.after_step(1, 1.0, {}, obs=OBS)
     assert describer.calls == 10  # once per step, shared by the request and the rules
+
+    # a lookahead without rules needs them too: its conditions read them
+    look = Lookahead(
+        when=[Condition(feature="pole_angle", op=">", value=0.0)],
+        probe_actions=["LEFT"],
+        idle_action="RIGHT",
+    )
+    describer = CountingDescriber()
+    loop = make_loop(
+        Answers(Strategy(lookahead=look, horizon=1000)), measure="on_demand", describer=describer
+    )
+    loop.begin(obs=OBS)
+    for _ in range(10):
+        planned = loop.before_step()
+        assert planned.features is not None
+        loop.after_step(1, 1.0, {}, obs=OBS)
+    assert describer.calls == 10
 
 
 def test_every_step_measures_each_observation_once() -> None:
