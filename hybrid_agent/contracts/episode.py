@@ -45,7 +45,7 @@ class LookaheadStats:
     replaced: int = 0  # ... and replaced by another plan's first step
     hopeless: int = 0  # ... where no plan kept every life (the executor's action was kept)
     copy_steps: int = 0  # agent steps played on the copy
-    valued: int = 0  # replaced steps whose plan the executor's values chose (of several kept)
+    valued: int = 0  # ... where the executor's values chose among several plans that kept them
 
 
 @dataclass
