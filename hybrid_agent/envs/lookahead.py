@@ -78,7 +78,7 @@ class ActionCheck:
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma: must be in [0, 1], got {gamma}")
         game: Any = env.unwrapped
-        if not hasattr(game, "ale") or not hasattr(game, "_action_set"):
+        if not _copyable(game):
             raise ValueError(f"{game!r} is not an ALE game: nothing to copy")
         self._real = game.ale
         self._game = game
@@ -116,8 +116,7 @@ class ActionCheck:
         gamma: float = 0.99,
     ) -> ActionCheck | None:
         """A check for ``env``, or None when its game cannot be copied (not an ALE game)."""
-        game = env.unwrapped
-        if not hasattr(game, "ale") or not hasattr(game, "_action_set"):
+        if not _copyable(env.unwrapped):
             return None
         return cls(env, action_names, values=values, gamma=gamma)
 
@@ -244,6 +243,11 @@ class ActionCheck:
             copy.setDifficulty(difficulty)
         self._copy = copy
         return copy
+
+
+def _copyable(game: Any) -> bool:
+    """Whether ``game`` (an env's ``unwrapped``) is an ALE game whose state can be copied."""
+    return hasattr(game, "ale") and hasattr(game, "_action_set")
 
 
 def _stack(frames: list[np.ndarray]) -> np.ndarray:
