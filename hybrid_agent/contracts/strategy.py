@@ -86,8 +86,9 @@ class Lookahead(Answer):
     .. ``max_wait``) and last "``idle_action`` throughout"; of those that keep every life it takes
     the first step of the one with the most game score over the horizon (the earliest on a tie;
     an agent asked to, ``HybridAgent(lookahead_values=True)``, adds its executor's value of where
-    each plan ends). When none keeps every life, the executor's action is taken. A copy exists only where the
-    service runs the game itself (Atari); elsewhere, a client-side session say, it is ignored.
+    each plan ends). When none keeps every life, the executor's action is taken. A copy exists
+    only where the service runs the game itself (Atari); elsewhere, a client-side session say, it
+    is ignored.
     """
 
     when: list[Condition] = Field(min_length=1, max_length=MAX_CONDITIONS)
