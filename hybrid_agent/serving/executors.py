@@ -223,11 +223,10 @@ def _build_untrained(env_id: str) -> _Loaded:
         shape, dtype, names = tuple(space.shape), np.dtype(space.dtype), action_names(env)
     finally:
         env.close()
-    preset = preset_for(env_family(env_id))
+    config = get_preset(preset_for(env_family(env_id)))
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(UNTRAINED_SEED)
-        network = build_q_network(get_preset(preset), shape, len(names)).eval()
-    config = get_preset(preset)
+        network = build_q_network(config, shape, len(names)).eval()
     return _Loaded(
         network=network,
         action_names=names,
