@@ -5,6 +5,7 @@ from __future__ import annotations
 import typing
 
 import pytest
+from pydantic import ValidationError
 
 from hybrid_agent.executor.config import PRESET_ENVS, PRESETS
 from hybrid_agent.training.spec import JobSpec, PresetName
@@ -19,3 +20,33 @@ def test_the_job_presets_are_the_executor_presets() -> None:
 def test_a_job_of_each_preset_builds_its_config(name: str) -> None:
     spec = JobSpec(env_id=PRESET_ENVS[name], preset=name, total_steps=1000)
     assert spec.dqn_config() == PRESETS[name]
+
+
+@pytest.mark.parametrize(
+    ("env_id", "strategy", "problem"),
+    [
+        ("CartPole-v1", {"kind": "rules"}, "needs an Atari game to copy"),
+        ("ALE/VideoPinball-v5", None, "needs a planner's strategies in training"),
+    ],
+)
+def test_train_lookahead_without_what_it_needs_is_refused(
+    env_id: str, strategy: dict[str, str] | None, problem: str
+) -> None:
+    with pytest.raises(ValidationError, match=problem) as raised:
+        JobSpec(
+            env_id=env_id,
+            total_steps=1000,
+            config={"train_lookahead": True},
+            strategy=strategy,  # type: ignore[arg-type]
+        )
+    assert raised.value.errors()[0]["loc"] == ("config", "train_lookahead")
+
+
+def test_train_lookahead_with_a_planner_on_an_atari_game_is_accepted() -> None:
+    spec = JobSpec(
+        env_id="ALE/VideoPinball-v5",
+        total_steps=1000,
+        config={"train_lookahead": True},
+        strategy={"kind": "rules"},  # type: ignore[arg-type]
+    )
+    assert spec.dqn_config().train_lookahead

@@ -106,6 +106,10 @@ def wait_job(client: httpx.Client, job_id: str, until: Any, timeout_s: float = 1
             "body.curriculum",
         ),
         ({"env_id": "CartPole-v1", "total_steps": 1000, "priority": 1}, "body.priority"),
+        (
+            {"env_id": "CartPole-v1", "total_steps": 1000, "config": {"train_lookahead": True}},
+            "body.config.train_lookahead",
+        ),
     ],
 )
 def test_bad_specs_are_422_problems_naming_the_field(

@@ -324,3 +324,19 @@ def test_training_can_take_and_teach_the_actions_the_copy_chooses(
     assert np.all(sample.guides[sample.actions != 3] != 3)
     assert np.all(sample.guides[sample.guides == 3] == sample.actions[sample.guides == 3])
     assert np.mean(sample.actions == 3) > 0.5  # the strategies hold throughout training
+
+
+def test_training_says_when_its_lookahead_can_do_nothing() -> None:
+    from hybrid_agent.executor import DQN, load_config
+
+    dqn = _pinball_dqn(True)
+    with pytest.warns(UserWarning, match="no strategist"):
+        dqn.learn(5)  # type: ignore[attr-defined]
+    assert dqn.lookahead_stats is None  # type: ignore[attr-defined]
+    cart = DQN(
+        config=load_config({"preset": "cartpole", "train_lookahead": True}),
+        env_id="CartPole-v1",
+        seed=0,
+    )
+    with pytest.warns(UserWarning, match="not an ALE game"):
+        _learn(cart, 5)

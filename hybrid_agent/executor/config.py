@@ -94,7 +94,8 @@ class DQNConfig(BaseModel):
         False,
         description="Apply the strategies' `lookahead` to training actions too (needs a "
         "strategist in `learn` and an Atari env): an action the copy of the game replaces is "
-        "the one taken and stored, and the guide margin teaches it as a rule's action.",
+        "the one taken and stored, and the guide margin teaches it as a rule's action. Jobs "
+        "refuse it without those; `learn` warns.",
     )
     terminal_on_life_loss: bool = Field(
         False,

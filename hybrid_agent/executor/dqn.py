@@ -11,6 +11,7 @@ A `Strategist` passed to `learn` puts a planner's strategy on the training actio
 from __future__ import annotations
 
 import time
+import warnings
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -171,6 +172,8 @@ class DQN:
             raise ValueError(f"total_steps: must be >= 0, got {total_steps}")
         if strategist is not None and self.config.guide_margin > 0 and total_steps > 0:
             self.guided_by = strategist.planner_name
+        if self.config.train_lookahead and total_steps > 0:
+            self._warn_if_no_lookahead(strategist)
         if self.exploration_steps is None:
             self.exploration_steps = self.config.exploration_horizon(total_steps)
         exploration = self._exploration()
@@ -257,6 +260,16 @@ class DQN:
                 self._check.stats = stats
             self._check_env = self.env
         return self._check
+
+    def _warn_if_no_lookahead(self, strategist: Strategist | None) -> None:
+        # Nothing in the run would show that the option did nothing: say so once, up front.
+        if strategist is None:
+            why = "learn() was given no strategist"
+        elif self._action_check() is None:
+            why = f"{self.env_id} is not an ALE game, so there is no copy to try actions on"
+        else:
+            return
+        warnings.warn(f"train_lookahead is on but does nothing: {why}", UserWarning, stacklevel=3)
 
     @property
     def lookahead_stats(self) -> LookaheadStats | None:

@@ -249,8 +249,28 @@ def describe(problems: list[Problem]) -> str:
     return "; ".join(f"{'.'.join(map(str, loc))}: {msg}" for loc, msg in problems)
 
 
+def _lookahead_problems(spec: JobSpec) -> list[Problem]:
+    """``train_lookahead`` needs what it acts through: a planner's strategies and an Atari game
+    (the copy clones an ALE); without them it would silently do nothing."""
+    try:
+        config = spec.dqn_config()
+    except ValidationError:  # reported by _config_errors
+        return []
+    if not config.train_lookahead:
+        return []
+    loc: tuple[str | int, ...] = ("config", "train_lookahead")
+    if task_for(spec.env_id).family != "atari":
+        return [(loc, f"needs an Atari game to copy; {spec.env_id} is not one")]
+    if spec.strategy is None:
+        return [
+            (loc, 'needs a planner\'s strategies in training: set strategy, e.g. {"kind": "rules"}')
+        ]
+    return []
+
+
 def _problems(spec: JobSpec) -> list[Problem]:
     problems = reward_problems(("reward",), spec.reward, spec.env_id)
+    problems += _lookahead_problems(spec)
     if spec.kind == "train" and spec.curriculum is not None:
         problems.append((("curriculum",), "only jobs of kind 'curriculum' take one"))
     elif isinstance(spec.curriculum, Curriculum):
