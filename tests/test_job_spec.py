@@ -50,3 +50,22 @@ def test_train_lookahead_with_a_planner_on_an_atari_game_is_accepted() -> None:
         strategy={"kind": "rules"},  # type: ignore[arg-type]
     )
     assert spec.dqn_config().train_lookahead
+
+
+def test_the_train_command_asks_for_strategies_with_a_job(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from hybrid_agent.cli import COMMANDS, _parser, main
+    from hybrid_agent.training import job_command
+
+    argv = ["train", "--preset", "videopinball", "--set", "train_lookahead=true"]
+    args = _parser(COMMANDS).parse_args([*argv, "--strategy", "rules", "--total-steps", "1000"])
+    assert job_command.wanted(args)  # strategies run through the job system
+    spec = JobSpec.model_validate(job_command.spec_from_args(args))
+    assert spec.strategy is not None and spec.strategy.kind == "rules"
+    assert spec.dqn_config().train_lookahead
+    # without strategies, neither a plain run nor a job starts, and both say what is missing
+    assert main(argv) == 2
+    assert "add --strategy rules" in capsys.readouterr().err
+    assert main([*argv, "--backend", "local"]) == 2
+    assert "needs a planner's strategies" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -326,13 +327,18 @@ def test_training_can_take_and_teach_the_actions_the_copy_chooses(
     assert np.mean(sample.actions == 3) > 0.5  # the strategies hold throughout training
 
 
-def test_training_says_when_its_lookahead_can_do_nothing() -> None:
+def test_training_says_when_its_lookahead_or_guide_margin_can_do_nothing() -> None:
     from hybrid_agent.executor import DQN, load_config
 
     dqn = _pinball_dqn(True)
-    with pytest.warns(UserWarning, match="no strategist"):
+    with pytest.warns(UserWarning, match="no strategist") as caught:
         dqn.learn(5)  # type: ignore[attr-defined]
+    assert "guide_margin=0.8" in str(caught[0].message)
+    assert "train_lookahead" in str(caught[0].message)
     assert dqn.lookahead_stats is None  # type: ignore[attr-defined]
+    with warnings.catch_warnings():  # with strategies on an Atari game, all is in use
+        warnings.simplefilter("error")
+        _learn(_pinball_dqn(True), 5)
     cart = DQN(
         config=load_config({"preset": "cartpole", "train_lookahead": True}),
         env_id="CartPole-v1",

@@ -172,8 +172,8 @@ class DQN:
             raise ValueError(f"total_steps: must be >= 0, got {total_steps}")
         if strategist is not None and self.config.guide_margin > 0 and total_steps > 0:
             self.guided_by = strategist.planner_name
-        if self.config.train_lookahead and total_steps > 0:
-            self._warn_if_no_lookahead(strategist)
+        if total_steps > 0:
+            self._warn_about_idle_options(strategist)
         if self.exploration_steps is None:
             self.exploration_steps = self.config.exploration_horizon(total_steps)
         exploration = self._exploration()
@@ -261,15 +261,21 @@ class DQN:
             self._check_env = self.env
         return self._check
 
-    def _warn_if_no_lookahead(self, strategist: Strategist | None) -> None:
-        # Nothing in the run would show that the option did nothing: say so once, up front.
+    def _warn_about_idle_options(self, strategist: Strategist | None) -> None:
+        # Nothing in a run would show that an option learned nothing: say so once, up front.
+        cfg, idle, why = self.config, [], ""
         if strategist is None:
-            why = "learn() was given no strategist"
-        elif self._action_check() is None:
+            if cfg.guide_margin > 0:
+                idle.append(f"guide_margin={cfg.guide_margin} (no rule actions to learn from)")
+            if cfg.train_lookahead:
+                idle.append("train_lookahead (no strategies to look ahead with)")
+            why = "learn() has no strategist: give it one, or a job a `strategy`"
+        elif cfg.train_lookahead and self._action_check() is None:
+            idle.append("train_lookahead")
             why = f"{self.env_id} is not an ALE game, so there is no copy to try actions on"
-        else:
-            return
-        warnings.warn(f"train_lookahead is on but does nothing: {why}", UserWarning, stacklevel=3)
+        if idle:
+            message = f"{' and '.join(idle)} will do nothing: {why}"
+            warnings.warn(message, UserWarning, stacklevel=3)
 
     @property
     def lookahead_stats(self) -> LookaheadStats | None:

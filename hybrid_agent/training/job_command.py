@@ -1,6 +1,7 @@
-"""``hybrid-agent train --curriculum FILE|planner --backend local|ray``: a job from the CLI.
+"""``hybrid-agent train --curriculum FILE|planner --backend local|ray --strategy rules|llm``: a
+job from the CLI.
 
-``train_command`` hands over to :func:`run` when either flag is given (see :func:`wanted`). The
+``train_command`` hands over to :func:`run` when one of these is given (see :func:`wanted`). The
 job goes through the same store, supervisor, worker and curriculum runner as a job submitted
 over HTTP, so it is listed by the service, resumable, and registers its model on success.
 Ctrl-C asks the job to cancel (it stops at a checkpoint); a second Ctrl-C leaves it running.
@@ -19,7 +20,9 @@ POLL_S = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    group = parser.add_argument_group("jobs (run through the job system; both imply it)")
+    group = parser.add_argument_group(
+        "jobs (run through the job system; --curriculum, --backend and --strategy imply it)"
+    )
     group.add_argument(
         "--curriculum",
         metavar="FILE|planner",
@@ -33,11 +36,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--reward", metavar="FILE|planner", help="Reward spec from a JSON file, or the planner's."
     )
+    group.add_argument(
+        "--strategy",
+        choices=("rules", "llm"),
+        help="A planner's strategies direct the executor in training (the jobs' `strategy`, "
+        "sync): what the guide margin and train_lookahead learn from.",
+    )
     group.add_argument("--model-name", help="Name in the model registry (default job-<id>).")
 
 
 def wanted(args: argparse.Namespace) -> bool:
-    return bool(args.curriculum or args.backend)
+    return bool(args.curriculum or args.backend or args.strategy)
 
 
 def spec_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -67,6 +76,8 @@ def spec_from_args(args: argparse.Namespace) -> dict[str, Any]:
         body["curriculum"] = _file_or_planner(args.curriculum)
     if args.reward:
         body["reward"] = _file_or_planner(args.reward)
+    if args.strategy:
+        body["strategy"] = {"kind": args.strategy}
     return body
 
 

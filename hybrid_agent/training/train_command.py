@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--resume", type=Path, metavar="DIR", help="a run dir or checkpoint dir to continue"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
-    job_command.add_arguments(parser)  # --curriculum, --backend, --reward, --model-name
+    job_command.add_arguments(parser)  # --curriculum, --backend, --strategy, --reward, ...
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,6 +106,8 @@ def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
     preset = args.preset or file_preset or preset_for(family)
     values: dict[str, Any] = {"preset": preset, **file_values}
     config = load_config(values, **parse_assignments(args.assignments))
+    if config.train_lookahead:  # a plain run has no planner: it would never look ahead
+        raise ValueError("train_lookahead needs a planner's strategies: add --strategy rules")
     total = args.total_steps or DEFAULT_TOTAL_STEPS[family]
     # The preset's env overrides (e.g. Video Pinball without nudges) when training its own env.
     env_overrides = (
