@@ -250,6 +250,30 @@ def test_the_executors_values_choose_among_the_plans_that_keep_the_ball() -> Non
     assert flat.choose(NOOP, look) == NOOP
 
 
+def test_a_lost_try_is_kept_as_the_transitions_the_real_game_gives() -> None:
+    env, names = _deterministic_pinball()
+    check = ActionCheck(env, names, record_losses=True)  # type: ignore[arg-type]
+    _launch_then_noop(env, DRAIN_STEP - 11)
+    obs, *_ = env.step(NOOP)  # type: ignore[attr-defined]  # where _at_the_drain stops
+    ale = env.unwrapped.ale  # type: ignore[attr-defined]
+    lives = ale.lives()
+    check.choose(NOOP, _look())  # NOOP held loses the ball here; waiting, then UP, keeps it
+    assert check.stats.hopeless == 0
+    losses = check.take_losses(np.asarray(obs))
+    assert losses and check.take_losses(np.asarray(obs)) == []  # taken once
+    assert all(steps[-1].life_lost and len(steps) <= 16 for steps in losses)
+    own = losses[0]  # the executor's action held: NOOP throughout
+    assert [step.action for step in own] == [NOOP] * len(own)
+    assert np.array_equal(own[0].obs, np.asarray(obs))
+    for step in own:  # the same steps in the real game (sticky actions off) give the same
+        real_obs, reward, *_ = env.step(NOOP)  # type: ignore[attr-defined]
+        assert np.array_equal(step.next_obs, np.asarray(real_obs)) and step.reward == reward
+    assert ale.lives() < lives
+    quiet = ActionCheck(env, names)  # type: ignore[arg-type]
+    env.reset(seed=0)  # type: ignore[attr-defined]
+    assert quiet.take_losses(np.zeros((4, 84, 84), np.uint8)) == []  # off unless asked
+
+
 def test_values_need_make_envs_observations() -> None:
     env = make_env(VP, seed=0, nudge=0)
     from gymnasium.wrappers import FlattenObservation
@@ -258,21 +282,24 @@ def test_values_need_make_envs_observations() -> None:
     with pytest.raises(ValueError, match="make_env's observations"):
         ActionCheck(flat, ["NOOP"] * 6, values=lambda obs: np.zeros(len(obs)))
     assert ActionCheck(flat, [str(i) for i in range(6)]) is not None  # no values: any shape
+    with pytest.raises(ValueError, match="record_losses: need make_env's observations"):
+        ActionCheck(flat, [str(i) for i in range(6)], record_losses=True)
 
 
 # ---------------------------------------------------------------------------- in training
 
 
-def _pinball_dqn(train_lookahead: bool) -> object:
+def _pinball_dqn(train_lookahead: bool, losses: bool = False, buffer: int = 2_000) -> object:
     from hybrid_agent.executor import DQN, load_config
 
     config = load_config(
         {
             "preset": "videopinball",
-            "buffer_size": 2_000,
+            "buffer_size": buffer,
             "learning_starts": 10_000,  # no update: only what is stored matters here
             "guide_margin": 0.8,
             "train_lookahead": train_lookahead,
+            "train_lookahead_losses": losses,
         }
     )
     return DQN(config=config, env_id=VP, seed=0, env_overrides={"nudge": 0})
@@ -346,3 +373,32 @@ def test_training_says_when_its_lookahead_or_guide_margin_can_do_nothing() -> No
     )
     with pytest.warns(UserWarning, match="not an ALE game"):
         _learn(cart, 5)
+
+
+def test_training_stores_the_copys_lost_tries_as_episodes_of_their_own(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    taken: list[list[object]] = []
+    original = ActionCheck.take_losses
+
+    def spy(self: ActionCheck, obs: np.ndarray) -> list[list[object]]:
+        losses = original(self, obs)
+        taken.extend(losses)  # type: ignore[arg-type]
+        return losses  # type: ignore[return-value]
+
+    monkeypatch.setattr(ActionCheck, "take_losses", spy)
+    dqn = _pinball_dqn(True, losses=True, buffer=5_000)
+    _learn(dqn, 1_500)
+    replay = dqn.replay  # type: ignore[attr-defined]
+    stored = sum(len(steps) for steps in taken)
+    assert taken and dqn.copy_transitions == stored  # type: ignore[attr-defined]
+    assert dqn.num_timesteps == 1_500  # type: ignore[attr-defined]  # env steps only
+    assert len(replay) == 1_500 + stored
+    # each lost try ends terminal there (terminal_on_life_loss), beside the real lost lives
+    terminals = int(replay._terminated[: len(replay)].sum())
+    assert terminals >= len(taken)
+    sample = replay.sample(200)  # the real and the copy's steps sample together
+    assert sample.obs.shape == (200, 4, 84, 84)
+    dqn.close()  # type: ignore[attr-defined]
+    with pytest.raises(ValueError, match="needs train_lookahead"):
+        _pinball_dqn(False, losses=True)

@@ -13,6 +13,10 @@ seen as the executor would see it (the copy's last frames, preprocessed as ``mak
 The copy sees only ``horizon`` steps; the executor has learned what follows them. Over an
 untrained executor the values are near zero and the choice is the score's, as without them.
 
+In training, the tries that lose a life can be kept (``record_losses``) and played again as
+transitions (:meth:`ActionCheck.take_losses`): short episodes of what drains the ball, which the
+learner's own games show only a few times each.
+
 Only environments made by ``make_env`` for the atari family have a copy (:meth:`ActionCheck.of`
 answers None for any other); a client-side session has no game to copy at all.
 """
@@ -54,6 +58,28 @@ class _Tried:
 
 
 @dataclass(frozen=True, slots=True)
+class CopyStep:
+    """One step of a try on the copy, as the real env would have given it (``make_env``'s
+    observations, raw game score)."""
+
+    obs: np.ndarray
+    action: int  # env action index
+    reward: float
+    next_obs: np.ndarray
+    life_lost: bool  # the try's last step: a life was lost (or the game ended) here
+
+
+@dataclass(frozen=True, slots=True)
+class _Lost:
+    """A try that lost a life, to be played again with frames by ``take_losses``."""
+
+    state: Any
+    lives: int
+    prefix: tuple[int, ...]
+    plan: _Compiled
+
+
+@dataclass(frozen=True, slots=True)
 class _Compiled:
     """A ``Lookahead`` against one env's actions: the plans to try, as action indices."""
 
@@ -74,6 +100,7 @@ class ActionCheck:
         *,
         values: StateValues | None = None,
         gamma: float = 0.99,
+        record_losses: bool = False,
     ) -> None:
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma: must be in [0, 1], got {gamma}")
@@ -100,8 +127,12 @@ class ActionCheck:
         self._values = values
         self._gamma = float(gamma)
         shape = getattr(env.observation_space, "shape", None)
-        if values is not None and shape != (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE):
-            raise ValueError(f"values: need make_env's observations, this env's are {shape}")
+        frames = shape == (FRAME_STACK, SCREEN_SIZE, SCREEN_SIZE)
+        if (values is not None or record_losses) and not frames:
+            which = "values" if values is not None else "record_losses"
+            raise ValueError(f"{which}: need make_env's observations, this env's are {shape}")
+        self._record = record_losses
+        self._lost: list[_Lost] = []
         self._copy: Any = None  # the second ALE, loaded on first use
         self._compiled: dict[int, tuple[Lookahead, _Compiled]] = {}
         self.stats = LookaheadStats()
@@ -114,11 +145,12 @@ class ActionCheck:
         *,
         values: StateValues | None = None,
         gamma: float = 0.99,
+        record_losses: bool = False,
     ) -> ActionCheck | None:
         """A check for ``env``, or None when its game cannot be copied (not an ALE game)."""
         if not _copyable(env.unwrapped):
             return None
-        return cls(env, action_names, values=values, gamma=gamma)
+        return cls(env, action_names, values=values, gamma=gamma, record_losses=record_losses)
 
     def reset_stats(self) -> LookaheadStats:
         """This episode's counts so far; the next ones start from zero."""
@@ -169,19 +201,49 @@ class ActionCheck:
         every life over the horizon, or when nothing does); see :class:`Lookahead`."""
         return self._choose(action, self.compile(look))
 
+    def take_losses(self, obs: np.ndarray) -> list[list[CopyStep]]:
+        """The tries of the checks since the last call that lost a life, played again on the copy
+        from ``obs`` (the real observation at the checked step) to the step that lost it; empty
+        without ``record_losses``. The copy has no sticky actions, so a replay is exact."""
+        lost, self._lost = self._lost, []
+        return [self._replay(item, np.asarray(obs)) for item in lost]
+
+    def _replay(self, lost: _Lost, obs: np.ndarray) -> list[CopyStep]:
+        copy = self._copy if self._copy is not None else self._load()
+        copy.restoreState(lost.state)
+        plan, steps = lost.plan, []
+        for t in range(plan.horizon):
+            action = lost.prefix[t] if t < len(lost.prefix) else plan.idle
+            reward, pair = 0.0, []
+            for f in range(FRAME_SKIP):
+                reward += copy.act(self._ale_actions[action])
+                if f >= FRAME_SKIP - 2:
+                    pair.append(copy.getScreenGrayscale())
+            next_obs = np.concatenate([obs[1:], _stack(pair)])
+            lost_life = copy.lives() < lost.lives or copy.game_over()
+            steps.append(CopyStep(obs, action, reward, next_obs, lost_life))
+            if lost_life:
+                break
+            obs = next_obs
+        return steps
+
     def _choose(self, action: int, plan: _Compiled) -> int:
         self.stats.checked += 1
         state = self._real.cloneState()
         lives = self._real.lives()
-        if self._try(state, lives, (action,) * plan.hold, plan, leaf=False).kept:
+        own = (action,) * plan.hold
+        if self._try(state, lives, own, plan, leaf=False).kept:
             return action
         # the leaf frames need a full stack inside the horizon
         valued = self._values is not None and plan.horizon >= FRAME_STACK
-        kept = [
-            (tried[0] if tried else plan.idle, t)
-            for tried in plan.plans
-            if (t := self._try(state, lives, tried, plan, leaf=valued)).kept
-        ]
+        if self._record:
+            self._lost.append(_Lost(state, lives, own, plan))
+        kept = []
+        for tried in plan.plans:
+            if (t := self._try(state, lives, tried, plan, leaf=valued)).kept:
+                kept.append((tried[0] if tried else plan.idle, t))
+            elif self._record:
+                self._lost.append(_Lost(state, lives, tried, plan))
         if not kept:
             self.stats.hopeless += 1
             return action

@@ -97,6 +97,13 @@ class DQNConfig(BaseModel):
         "the one taken and stored, and the guide margin teaches it as a rule's action. Jobs "
         "refuse it without those; `learn` warns.",
     )
+    train_lookahead_losses: bool = Field(
+        False,
+        description="With `train_lookahead`: also store every try of the copy that lost a life "
+        "as a short episode in the replay, from the checked step to the lost life (terminal "
+        "there with `terminal_on_life_loss`), so the executor learns the drains its own games "
+        "show only a few times each. Needs unshaped rewards (the copy has no shaping).",
+    )
     terminal_on_life_loss: bool = Field(
         False,
         description="A lost life ends the bootstrapped return in the replay (the env plays on): "
@@ -182,6 +189,10 @@ class DQNConfig(BaseModel):
             raise ValueError(
                 f"batch_size ({self.batch_size}) must not exceed buffer_size ({self.buffer_size})"
             )
+        if self.train_lookahead_losses and not self.train_lookahead:
+            raise ValueError("train_lookahead_losses needs train_lookahead (it keeps its tries)")
+        if self.train_lookahead_losses and self.reward_spec is not None:
+            raise ValueError("train_lookahead_losses needs unshaped rewards: the copy has none")
         return self
 
     def exploration_horizon(self, total_steps: int) -> int:

@@ -139,6 +139,7 @@ class DQN:
         self.last_eval_returns: list[float] | None = None
         self._obs: np.ndarray | None = None
         self._check: ActionCheck | None = None  # train_lookahead's copy of the game
+        self.copy_transitions = 0  # train_lookahead_losses: the copy's steps stored
         self._check_env: gym.Env[Any, Any] | None = None
         self._episode = [0.0, 0.0, 0]  # raw return, shaped return, length of the running one
         self._recent: deque[tuple[float, float, int]] = deque(maxlen=_RECENT_EPISODES)
@@ -234,6 +235,8 @@ class DQN:
         # while the env plays on; the episode counters below follow the real episode.
         ends = terminated or (cfg.terminal_on_life_loss and bool(info.get("life_lost", False)))
         self.replay.add(obs, action, stored, next_obs, ends, truncated and not ends, guide=guide)
+        if self._check is not None and cfg.train_lookahead_losses:
+            self._store_copy_losses(obs)
         self.num_timesteps += 1
         if strategist is not None:
             strategist.after_step(float(reward), info, action)
@@ -250,12 +253,30 @@ class DQN:
                 strategist.episode_start(self.env, next_obs, start_info)
         self._obs = next_obs
 
+    def _store_copy_losses(self, obs: np.ndarray) -> None:
+        """The copy's tries that lost a life at this step, as episodes of their own in the
+        replay (each opens a new one there, and the real game's next step opens another)."""
+        cfg = self.config
+        assert self._check is not None
+        losses = self._check.take_losses(obs)
+        if self.reward_spec is not None:  # the copy's rewards are unshaped: keep them out
+            return
+        for steps in losses:
+            for step in steps:
+                reward = training_reward(step.reward, clip=cfg.reward_clip, scale=cfg.reward_scale)
+                ends = step.life_lost and cfg.terminal_on_life_loss
+                cut = step is steps[-1] and not ends  # the try goes on beyond what was played
+                self.replay.add(step.obs, step.action, reward, step.next_obs, ends, cut)
+                self.copy_transitions += 1
+
     def _action_check(self) -> ActionCheck | None:
         """The copy of the training env's game (remade when a stage replaces the env; None when
         it cannot be copied). Its counts run over the whole run: ``lookahead_stats``."""
         if self._check_env is not self.env:
             stats = self._check.stats if self._check is not None else None
-            self._check = ActionCheck.of(self.env, self.action_names)
+            self._check = ActionCheck.of(
+                self.env, self.action_names, record_losses=self.config.train_lookahead_losses
+            )
             if self._check is not None and stats is not None:
                 self._check.stats = stats
             self._check_env = self.env
@@ -273,6 +294,9 @@ class DQN:
         elif cfg.train_lookahead and self._action_check() is None:
             idle.append("train_lookahead")
             why = f"{self.env_id} is not an ALE game, so there is no copy to try actions on"
+        elif cfg.train_lookahead_losses and self.reward_spec is not None:
+            idle.append("train_lookahead_losses")
+            why = "this run's rewards are shaped, and the copy's are not"
         if idle:
             message = f"{' and '.join(idle)} will do nothing: {why}"
             warnings.warn(message, UserWarning, stacklevel=3)
@@ -412,7 +436,10 @@ class DQN:
                 "rollout/ep_len_mean": self._recent_mean(2),
                 "rollout/exploration_rate": epsilon,
                 **(
-                    {"rollout/lookahead_replaced": self._check.stats.replaced}
+                    {
+                        "rollout/lookahead_replaced": self._check.stats.replaced,
+                        "rollout/copy_transitions": self.copy_transitions,
+                    }
                     if self._check is not None
                     else {}
                 ),
