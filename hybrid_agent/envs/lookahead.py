@@ -214,11 +214,7 @@ class ActionCheck:
         plan, steps = lost.plan, []
         for t in range(plan.horizon):
             action = lost.prefix[t] if t < len(lost.prefix) else plan.idle
-            reward, pair = 0.0, []
-            for f in range(FRAME_SKIP):
-                reward += copy.act(self._ale_actions[action])
-                if f >= FRAME_SKIP - 2:
-                    pair.append(copy.getScreenGrayscale())
+            reward, pair = self._act(copy, action, grab=True)
             next_obs = np.concatenate([obs[1:], _stack(pair)])
             lost_life = copy.lives() < lost.lives or copy.game_over()
             steps.append(CopyStep(obs, action, reward, next_obs, lost_life))
@@ -271,19 +267,26 @@ class ActionCheck:
         score = discounted = 0.0
         frames: list[np.ndarray] = []
         for t in range(plan.horizon):
-            ale_action = self._ale_actions[prefix[t] if t < len(prefix) else plan.idle]
-            reward = 0.0
+            action = prefix[t] if t < len(prefix) else plan.idle
             grab = leaf and t >= plan.horizon - FRAME_STACK
-            for f in range(FRAME_SKIP):
-                reward += copy.act(ale_action)
-                if grab and f >= FRAME_SKIP - 2:  # AtariPreprocessing max-pools the last two
-                    frames.append(copy.getScreenGrayscale())
+            reward, pair = self._act(copy, action, grab=grab)
+            frames += pair
             score += reward
             discounted += self._gamma**t * reward
             self.stats.copy_steps += 1
             if copy.lives() < lives or copy.game_over():
                 return _Tried(False, score, discounted, None)
         return _Tried(True, score, discounted, _stack(frames) if leaf else None)
+
+    def _act(self, copy: Any, action: int, *, grab: bool) -> tuple[float, list[np.ndarray]]:
+        """One agent step on the copy: its reward, and (``grab``) the last two frames, which
+        ``AtariPreprocessing`` max-pools."""
+        reward, pair = 0.0, []
+        for f in range(FRAME_SKIP):
+            reward += copy.act(self._ale_actions[action])
+            if grab and f >= FRAME_SKIP - 2:
+                pair.append(copy.getScreenGrayscale())
+        return reward, pair
 
     def _load(self) -> Any:
         import ale_py
