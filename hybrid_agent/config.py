@@ -14,7 +14,7 @@ from urllib.parse import urlsplit
 from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from hybrid_agent.contracts.options import Cadence, PlannerKind, PlannerMode
+from hybrid_agent.contracts.options import Cadence, Dialect, PlannerKind, PlannerMode
 
 MIN_API_KEY_LENGTH = 16
 
@@ -36,14 +36,38 @@ class PlannerSettings(BaseModel):
         description="Model name sent to the endpoint.",
     )
     api_key: SecretStr | None = Field(None, description="Bearer token, if the endpoint needs one.")
-    timeout_s: float = Field(10.0, gt=0, le=600, description="Deadline for one HTTP call.")
+    timeout_s: float = Field(
+        60.0,
+        gt=0,
+        le=600,
+        description="Deadline for one HTTP call (a model on a CPU takes seconds per answer).",
+    )
     max_retries: int = Field(2, ge=0, le=10, description="Retries on 429, 5xx and timeouts.")
     max_retry_wait_s: float = Field(
         5.0, ge=0, le=120, description="Longest Retry-After honoured; longer waits fall back."
     )
     temperature: float = Field(0.0, ge=0, le=2)
     seed: int | None = Field(0, description="Sent to the endpoint; part of the reply-cache key.")
-    max_tokens: int = Field(1024, ge=16, le=32768, description="Completion tokens per call.")
+    max_tokens: int | None = Field(
+        None,
+        ge=16,
+        le=32768,
+        description="Completion tokens per call; default: derived per answer kind from its "
+        "schema (a strategy a few hundred, an analysis up to 4096).",
+    )
+    dialect: Literal["auto"] | Dialect = Field(
+        "auto",
+        description="How the endpoint takes structured output: `auto` tries `json_schema`, "
+        "`json_object_schema`, `json_object`, `prompt` in turn and remembers what worked; "
+        "pin one where `hybrid-agent planner check` says so.",
+    )
+    context_tokens: int | None = Field(
+        None,
+        ge=256,
+        le=10_000_000,
+        description="The model's context size in tokens, for trimming prompts; default: "
+        "learned from the server's first context-length error.",
+    )
     max_reply_bytes: int = Field(
         1_000_000,
         ge=1024,
@@ -67,7 +91,17 @@ class PlannerSettings(BaseModel):
     )
     every_n: int = Field(100, ge=1, le=1_000_000, description="Steps between strategy requests.")
     deadline_s: float = Field(
-        2.0, gt=0, le=600, description="How long the agent waits for a strategy before rules."
+        30.0,
+        gt=0,
+        le=600,
+        description="Async mode: how long the agent waits for a strategy before rules answer.",
+    )
+    finish_wait_s: float = Field(
+        30.0,
+        ge=0,
+        le=600,
+        description="How long an ending episode, session or job waits for a planner call still "
+        "in flight; a call still running then is recorded as `abandoned`.",
     )
     cache_dir: Path | None = Field(
         None, description="Reply cache directory; default `<data_dir>/planner_cache`."
@@ -76,7 +110,12 @@ class PlannerSettings(BaseModel):
     def cadence(self, *, mode: PlannerMode) -> Cadence:
         """The defaults of a planning loop: these settings' ``every_n`` and ``deadline_s``,
         with the caller's ``mode``."""
-        return Cadence(every_n=self.every_n, mode=mode, deadline_s=self.deadline_s)
+        return Cadence(
+            every_n=self.every_n,
+            mode=mode,
+            deadline_s=self.deadline_s,
+            finish_wait_s=self.finish_wait_s,
+        )
 
     def secrets(self) -> list[str]:
         """The endpoint's key and any password in ``base_url`` (for :func:`redact`)."""

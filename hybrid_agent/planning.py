@@ -38,7 +38,8 @@ until the next answer. Without a planner nothing is asked.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import CancelledError, Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from time import monotonic
 from typing import Any, Literal
@@ -147,7 +148,9 @@ class PlanningLoop:
         self._pool: ThreadPoolExecutor | None = None
         # The last request sent, kept past its episode: none is sent before it is done.
         self._inflight: Future[Planned[Strategy]] | None = None
-        self._abandoned: list[Future[Planned[Strategy]]] = []
+        # Requests whose answer no longer takes effect (past their deadline, or their episode
+        # ended): recorded when they are done, or as abandoned at the end.
+        self._abandoned: list[_Pending] = []
         self._pending: _Pending | None = None
         self._reset(0)
 
@@ -173,8 +176,9 @@ class PlanningLoop:
     ) -> None:
         """Start an episode at ``obs`` of ``env`` (``info``: what its reset returned; a game
         has lives when it reports some there or later). ``step``: where the episode stands
-        when planning joins it late. Ends the previous episode first."""
-        self.finish()
+        when planning joins it late. Ends the previous episode first (a call still running
+        from it is not waited for: it is recorded when done, in this episode's calls)."""
+        self.finish(wait=False)
         self._reset(step)
         self._env = env
         lives = int((info or {}).get("lives", 0))
@@ -193,6 +197,8 @@ class PlanningLoop:
             return PlannedStep(step, None, None, None)
         if self._pending is not None:
             self._collect(step)
+        if self._abandoned:  # late answers are recorded as they arrive (a session never ends)
+            self._reap()
         if self._event is None and (
             self._last_request is None or step - self._last_request >= self.cadence.every_n
         ):
@@ -259,21 +265,68 @@ class PlanningLoop:
                 self._features = self.describer.features(self._env, self._obs)  # type: ignore[arg-type]
         return self._features
 
-    def finish(self) -> None:
-        """End the episode: record the calls of answers that arrived too late, stop the
-        worker thread (the next episode gets a fresh one)."""
+    def finish(self, *, wait: bool = True) -> None:
+        """End the episode: record the calls of answers that arrived too late (effective step
+        None), and stop the worker thread (the next episode gets a fresh one).
+
+        ``wait``: wait up to ``cadence.finish_wait_s`` for calls still running and record
+        each with its outcome; one still running then is recorded as ``abandoned``, with the
+        time it had run. Without ``wait`` (a new episode of the same loop), calls still
+        running stay pending and are recorded when done."""
         if self._pending is not None:
-            self._abandoned.append(self._pending.future)
+            self._abandoned.append(self._pending)
             self._pending = None
-        for future in self._abandoned:
-            if future.done() and not future.cancelled() and future.exception() is None:
-                self._record(future.result().call, None)
-        self._abandoned.clear()
+        if wait:
+            until = monotonic() + self.cadence.finish_wait_s
+            late, self._abandoned = self._abandoned, []
+            for pending in late:
+                self._settle(pending, max(0.0, until - monotonic()))
+        else:
+            self._reap()
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
 
     # ------------------------------------------------------------------ internals
+
+    def _reap(self) -> None:
+        """Record the late calls that are done; keep the others pending."""
+        late, self._abandoned = self._abandoned, []  # _record may trim, which reaps again
+        for pending in late:
+            if pending.future.done():
+                self._settle(pending, 0.0)
+            else:
+                self._abandoned.append(pending)
+
+    def _settle(self, pending: _Pending, timeout: float) -> None:
+        """Record a late call once it is done (waiting up to ``timeout``), else as abandoned."""
+        try:
+            answer = pending.future.result(timeout=timeout)
+        except FutureTimeout:
+            self._record(self._abandoned_call(pending), None)
+        except CancelledError:  # never started: nothing was sent
+            pass
+        except Exception:  # the fallback planner itself failed: it recorded nothing
+            pass
+        else:
+            self._record(answer.call, None)
+
+    def _abandoned_call(self, pending: _Pending) -> PlannerCall:
+        assert self.planner is not None
+        ran_s = monotonic() - pending.asked_at
+        name = self.planner.name
+        return PlannerCall(
+            capability="strategy",
+            # the Planner protocol's name; a planner of a test may go by another one
+            backend="rules" if name == "rules" else "llm",
+            latency_ms=ran_s * 1000.0,
+            outcome="abandoned",
+            fallback_reason=(
+                f"abandoned: still running {ran_s:.1f} s after the request when its episode "
+                f"ended (waited {self.cadence.finish_wait_s:g} s)"
+            ),
+            requested_at_step=pending.ctx.step,
+        )
 
     def _reset(self, step: int) -> None:
         self.step = step
@@ -375,7 +428,7 @@ class PlanningLoop:
             self._take(step, pending.future.result(), pending.ctx)
         elif monotonic() - pending.asked_at > self.cadence.deadline_s:
             self._pending = None
-            self._abandoned.append(pending.future)
+            self._abandoned.append(pending)
             deadline = self.cadence.deadline_s
             reason = f"deadline: no answer from {self.planner.name} within {deadline:g} s"
             answer = self._fallback_answer(pending.ctx, None, reason)
@@ -458,7 +511,7 @@ class PlanningLoop:
             if len(history) > 2 * keep:
                 del history[: len(history) - keep]
         if len(self._abandoned) > 2 * keep:
-            self._abandoned = [f for f in self._abandoned if not f.done()][-keep:]
+            self._reap()
 
 
 def _push(history: list[Any], value: Any, window: int) -> None:

@@ -29,6 +29,16 @@ def _one_torch_thread() -> Iterator[None]:
     yield
 
 
+@pytest.fixture(autouse=True)
+def _fresh_endpoint_memory() -> Iterator[None]:
+    """What the LLM planner learned of an endpoint (dialect, context) is kept per process and
+    keyed by URL; a test's stub may get an earlier test's port, so each test starts afresh."""
+    from hybrid_agent.planner.dialects import ENDPOINTS
+
+    ENDPOINTS.forget()
+    yield
+
+
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     if metafunc.module.__name__.startswith(BOTH_BACKENDS):
         # Module scope: each module runs all its SQLite tests, then all its PostgreSQL ones.

@@ -7,6 +7,7 @@ executes anything from a reply.
 from __future__ import annotations
 
 import ast
+import dataclasses
 import email.utils
 import json
 import threading
@@ -43,9 +44,10 @@ from hybrid_agent.contracts import (
     schema_hash,
 )
 from hybrid_agent.planner import LLMPlanner, RulesPlanner
+from hybrid_agent.planner.budget import answer_tokens
 from hybrid_agent.planner.feature_schema import narrow_to_features
 from hybrid_agent.planner.llm import retry_after_s
-from hybrid_agent.planner.wire import to_wire, wire_schema
+from hybrid_agent.planner.wire import inlined_schema, to_wire, wire_schema
 
 PINBALL_ACTIONS = ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN", "UPFIRE", "RIGHTFIRE", "LEFTFIRE"]
 CTX = PlanningContext(
@@ -180,7 +182,8 @@ def test_valid_answer_for_each_capability(
     assert req.path == "/v1/chat/completions"
     body = req.body
     assert body["model"] == "stub-model" and body["temperature"] == 0.0 and body["seed"] == 0
-    assert body["max_tokens"] == 1024
+    # the completion budget is derived from the answer's schema (planner/budget.py)
+    assert body["max_tokens"] == answer_tokens(inlined_schema(type(answer)))
     fmt = body["response_format"]
     assert fmt["type"] == "json_schema" and fmt["json_schema"]["strict"] is True
     expected = wire_schema(type(answer))
@@ -241,14 +244,22 @@ def test_prompt_lists_bounds_and_keeps_input_text_inside_the_data_block(
 
 # --------------------------------------------------------------------------- invalid replies
 
+# A rule whose threshold is out of range: a field that does not clamp (contracts/base.py CLAMPS)
+FAR_RULE = {
+    "when": [{"feature": "ball_y", "op": ">", "value": 1e12}],
+    "action_bias": None,
+    "allowed_actions": None,
+    "epsilon": None,
+    "rationale": None,
+}
+
 
 @pytest.mark.parametrize(
     ("bad_content", "error_mentions"),
     [
         ('{"horizon": 12, "rationale": "unterminated', "not valid JSON"),
         (json.dumps(wire(GOOD_STRATEGY, horizon="soon")), "horizon"),
-        (json.dumps(wire(GOOD_STRATEGY, epsilon=5.0)), "epsilon"),
-        (json.dumps(wire(GOOD_STRATEGY, action_bias=[{"key": "UP", "value": 3}])), "action_bias"),
+        (json.dumps(wire(GOOD_STRATEGY, rules=[FAR_RULE])), "rules.0.when.0.value"),
         (json.dumps(wire(GOOD_STRATEGY, action_bias=[{"key": "JUMP", "value": 1}])), "'JUMP'"),
         (json.dumps(wire(GOOD_STRATEGY, skill="god_mode")), "unknown skill"),
         (json.dumps(wire(GOOD_STRATEGY, launch_missiles=True)), "launch_missiles"),
@@ -257,8 +268,7 @@ def test_prompt_lists_bounds_and_keeps_input_text_inside_the_data_block(
     ids=[
         "invalid_json",
         "wrong_type",
-        "epsilon_range",
-        "bias_range",
+        "unclamped_range",
         "unknown_action",
         "unknown_skill",
         "extra_field",
@@ -279,11 +289,23 @@ def test_invalid_reply_is_re_asked_once_with_the_error(
     assert repair["role"] == "user" and error_mentions in repair["content"]
 
 
+def test_fields_marked_as_clamping_are_clamped_into_their_bounds(openai_stub: OpenAIStub) -> None:
+    # Servers whose grammar ignores numeric bounds write numbers like these (llama-cpp-python)
+    far = wire(GOOD_STRATEGY, epsilon=5.0, horizon=10**15)
+    far["action_bias"] = [{"key": "LEFT", "value": 3}, {"key": "UP", "value": -7}]
+    openai_stub.script(chat_reply(far))
+    planned = ask_strategy(make(openai_stub))
+    assert planned.call.outcome == "ok"
+    assert (planned.value.epsilon, planned.value.horizon) == (1.0, 100_000)
+    assert planned.value.action_bias == {"LEFT": 1.0, "UP": -1.0}
+
+
 def test_invalid_twice_falls_back_to_rules(openai_stub: OpenAIStub) -> None:
-    openai_stub.script(chat_reply("nope"), chat_reply(json.dumps(wire(GOOD_STRATEGY, epsilon=-1))))
+    bad = json.dumps(wire(GOOD_STRATEGY, rules=[FAR_RULE]))
+    openai_stub.script(chat_reply("nope"), chat_reply(bad))
     planned = ask_strategy(make(openai_stub))
     assert_fallback(planned, "invalid: ", RULES_STRATEGY)
-    assert "epsilon" in (planned.call.fallback_reason or "")
+    assert "rules.0.when.0.value" in (planned.call.fallback_reason or "")
     assert planned.call.attempts == 2 and len(openai_stub.requests) == 2
 
 
@@ -462,38 +484,6 @@ def test_every_answer_model_rejects_non_finite_numbers(
     if found:  # TaskInfo has no float
         with pytest.raises(ValueError, match="finite"):
             type(data).model_validate(bad_input)
-
-
-# --------------------------------------------------------------------------- server without schemas
-
-
-def test_400_on_json_schema_switches_to_json_mode_and_remembers(openai_stub: OpenAIStub) -> None:
-    planner = make(openai_stub)
-    # JSON-mode servers may answer in the model's own shape (a map, not key/value pairs).
-    native = GOOD_STRATEGY.model_dump(mode="json")
-    openai_stub.script(error_reply(400, "response_format json_schema is not supported"))
-    openai_stub.script(chat_reply(native))
-    planned = ask_strategy(planner)
-    assert planned.value == GOOD_STRATEGY
-    assert (planned.call.outcome, planned.call.attempts) == ("ok", 2)
-    first, second = openai_stub.requests
-    assert first.response_format is not None and first.response_format["type"] == "json_schema"
-    assert second.response_format == {"type": "json_object"}
-    assert len(second.messages) == len(first.messages)  # schema appended to the system message
-    sent = narrow_to_features(wire_schema(Strategy), CTX)  # the schema this context is sent
-    assert json.dumps(sent, separators=(",", ":")) in second.messages[0]["content"]
-    assert planner.schema_supported is False
-
-    openai_stub.script(chat_reply(to_wire(GOOD_STRATEGY)))
-    assert ask_strategy(planner).call.attempts == 1
-    assert openai_stub.requests[2].response_format == {"type": "json_object"}
-
-
-def test_400_in_json_mode_too_falls_back(openai_stub: OpenAIStub) -> None:
-    planner = make(openai_stub)
-    openai_stub.script(error_reply(400, "bad"), error_reply(400, "still bad"))
-    assert_fallback(ask_strategy(planner), "http_400: still bad", RULES_STRATEGY)
-    assert planner.schema_supported is True  # not learned from a server that failed both ways
 
 
 def test_other_4xx_falls_back_at_once(openai_stub: OpenAIStub) -> None:
@@ -734,3 +724,26 @@ def test_unreachable_reason_never_carries_a_url_password() -> None:
     planned = LLMPlanner(settings=settings).strategy(CTX)
     assert planned.call.outcome == "fallback"
     assert "pw-0123456789" not in str(planned.call.fallback_reason)
+
+
+def test_close_during_a_call_leaves_the_client_to_the_call(openai_stub: OpenAIStub) -> None:
+    """An episode that ends closes its planner; a call still running must not lose its answer
+    to a closed client (it did: "Cannot send a request, as the client has been closed")."""
+    release = threading.Event()
+    openai_stub.script(dataclasses.replace(chat_reply(to_wire(GOOD_STRATEGY)), hold=release))
+    planner = make(openai_stub)
+    answers: list[Planned[Strategy]] = []
+    thread = threading.Thread(target=lambda: answers.append(ask_strategy(planner)))
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not openai_stub.requests and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert planner.running == 1
+    planner.close()
+    assert not planner._client.is_closed  # the running call keeps it
+    release.set()
+    thread.join(timeout=30)
+    (answer,) = answers
+    assert answer.call.outcome == "ok" and answer.value == GOOD_STRATEGY
+    assert planner._client.is_closed and planner.running == 0  # the last call closed it
+    assert ask_strategy(planner).call.fallback_reason.startswith("unreachable")  # type: ignore[union-attr]

@@ -243,15 +243,25 @@ class Blocking(Answers):
                 self.running -= 1
 
 
-def async_loop(planner: Any, *, deadline_s: float = 600.0, keep: int | None = None) -> PlanningLoop:
+def async_loop(
+    planner: Any,
+    *,
+    deadline_s: float = 600.0,
+    keep: int | None = None,
+    finish_wait_s: float = 30.0,
+    on_call: Any = None,
+) -> PlanningLoop:
     return PlanningLoop(
         planner=planner,
         env_id="CartPole-v1",
         action_names=ACTIONS,
         skills=["default"],
         describer=describer_for("CartPole-v1"),
-        cadence=Cadence(every_n=5, mode="async", deadline_s=deadline_s),
+        cadence=Cadence(
+            every_n=5, mode="async", deadline_s=deadline_s, finish_wait_s=finish_wait_s
+        ),
         keep=keep,
+        on_call=on_call,
     )
 
 
@@ -305,6 +315,76 @@ def test_past_its_deadline_a_call_still_holds_the_next_request(
         assert planner.started == 1 and planner.most_running == 1
         sources = {s.source for s in loop.strategies}
         assert sources <= {"fallback:deadline", "fallback:held", "expired"}
+    finally:
+        planner.gate.set()
+        loop.finish()
+
+
+# --------------------------------------------------------------------------- every call recorded
+
+
+def release_when_started(planner: Blocking) -> threading.Thread:
+    """Open the planner's gate once its call has started (from another thread)."""
+
+    def run() -> None:
+        deadline = time.monotonic() + 60
+        while planner.started == 0 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        planner.gate.set()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_a_call_running_when_the_episode_ends_is_waited_for_and_recorded() -> None:
+    planner = Blocking(Strategy(allowed_actions=["RIGHT"], horizon=1000))
+    heard: list[PlannerCall] = []
+    loop = async_loop(planner, finish_wait_s=60, on_call=heard.append)
+    loop.begin(obs=OBS)
+    loop.before_step()  # the request goes out; the episode ends before any answer
+    release_when_started(planner)
+    loop.finish()  # waits for it
+    (call,) = loop.calls
+    assert call.outcome == "ok" and call.effective_step is None and call.requested_at_step == 0
+    assert heard == [call]
+
+
+def test_a_call_still_running_after_the_wait_is_recorded_as_abandoned() -> None:
+    planner = Blocking(Strategy(allowed_actions=["RIGHT"], horizon=1000))
+    heard: list[PlannerCall] = []
+    loop = async_loop(planner, finish_wait_s=0.0, on_call=heard.append)
+    try:
+        loop.begin(obs=OBS)
+        for _ in range(3):
+            loop.before_step()
+            loop.after_step(0, 1.0, {}, obs=OBS)
+        loop.finish()
+        (call,) = loop.calls
+        assert call.outcome == "abandoned" and call.effective_step is None
+        assert call.requested_at_step == 0 and call.latency_ms >= 0
+        assert (call.fallback_reason or "").startswith("abandoned: still running")
+        assert heard == [call]
+    finally:
+        planner.gate.set()
+
+
+def test_a_new_episode_does_not_wait_and_records_the_late_call_when_it_is_done() -> None:
+    planner = Blocking(Strategy(allowed_actions=["RIGHT"], horizon=1000))
+    loop = async_loop(planner, keep=8)  # a session: it restarts episodes, it never ends
+    try:
+        loop.begin(obs=OBS)
+        loop.before_step()
+        loop.begin(obs=OBS)  # does not block on the running call
+        assert loop.calls == []
+        planner.gate.set()
+        step_until(
+            loop,
+            lambda: any(
+                c.requested_at_step == 0 and c.backend == "rules" and c.effective_step is None
+                for c in loop.calls
+            ),
+        )
     finally:
         planner.gate.set()
         loop.finish()

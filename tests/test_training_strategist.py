@@ -165,7 +165,7 @@ def test_bad_strategy_specs_name_the_field() -> None:
     assert spec.strategy is not None and spec.strategy.kind == "rules"
     # a job waits for each answer unless its spec says otherwise; the numbers are the settings'
     cadence = spec.strategy.cadence(PlannerSettings().cadence(mode=TRAINING_CADENCE.mode))
-    assert cadence == Cadence(every_n=100, mode="sync", deadline_s=2.0)
+    assert cadence == Cadence(every_n=100, mode="sync", deadline_s=30.0, finish_wait_s=30.0)
     assert JobSpec.model_validate(base).strategy is None
     legacy = JobSpec.model_validate({**base, "strategy": {"planner": "llm", "every_n": 7}})
     assert legacy.strategy is not None and (legacy.strategy.kind, legacy.strategy.every_n) == (

@@ -41,7 +41,13 @@ from hybrid_agent.contracts.inputs import (
     PlanningEvent,
     TaskInfo,
 )
-from hybrid_agent.contracts.options import Cadence, PlannerKind, PlannerMode, PlannerOptions
+from hybrid_agent.contracts.options import (
+    Cadence,
+    Dialect,
+    PlannerKind,
+    PlannerMode,
+    PlannerOptions,
+)
 from hybrid_agent.contracts.planner import (
     Capability,
     Outcome,
@@ -79,6 +85,7 @@ __all__ = [
     "Curriculum",
     "CurriculumMetric",
     "CurriculumStage",
+    "Dialect",
     "EnvFamily",
     "EpisodeDigest",
     "EpisodeRecord",

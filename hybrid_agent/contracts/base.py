@@ -20,6 +20,12 @@ from pydantic import BaseModel, ConfigDict, StringConstraints
 Name = Annotated[str, StringConstraints(min_length=1, max_length=48, pattern=r"^[A-Za-z0-9_.-]+$")]
 ShortText = Annotated[str, StringConstraints(max_length=500)]
 
+# A number field marked so is clamped into its bounds when an answer is read off the wire
+# (hybrid_agent/planner/wire.py): a horizon of 10**15 means "as long as allowed", an exploration
+# rate of 1.5 means "explore fully". A field without the mark rejects an out-of-range number
+# (a reward weight or a threshold out of range is not a near miss but a wrong answer).
+CLAMPS: dict[str, Any] = {"x-clamp": True}
+
 
 class Answer(BaseModel):
     """Base of every planner answer: frozen, ``extra="forbid"``, no inf or NaN."""

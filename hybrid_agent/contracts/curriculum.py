@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from hybrid_agent.contracts.base import Answer, Name
+from hybrid_agent.contracts.base import CLAMPS, Answer, Name
 from hybrid_agent.contracts.reward import RewardSpec
 
 CurriculumMetric = Literal[
@@ -21,7 +21,7 @@ class AdvanceRule(Answer):
     metric: CurriculumMetric = "eval_mean_return"
     op: Literal[">=", "<="] = ">="
     threshold: float = Field(ge=-1e9, le=1e9)
-    window: int = Field(3, ge=1, le=100)
+    window: int = Field(3, ge=1, le=100, json_schema_extra=CLAMPS)
 
     def holds(self, values: list[float]) -> bool:
         if len(values) < self.window:
@@ -37,9 +37,13 @@ class CurriculumStage(Answer):
     env_overrides: dict[Name, OverrideValue] = Field(default_factory=dict, max_length=16)
     reward: RewardSpec | None = None
     epsilon: float | None = Field(
-        None, ge=0.0, le=1.0, description="Exploration floor for this stage; null = schedule."
+        None,
+        ge=0.0,
+        le=1.0,
+        description="Exploration floor for this stage; null = schedule.",
+        json_schema_extra=CLAMPS,
     )
-    budget_steps: int = Field(ge=100, le=50_000_000)
+    budget_steps: int = Field(ge=100, le=50_000_000, json_schema_extra=CLAMPS)
     advance: AdvanceRule | None = Field(None, description="Null = run the whole budget.")
 
 

@@ -12,16 +12,20 @@ from pydantic import BaseModel, ConfigDict, Field
 PlannerKind = Literal["rules", "llm"]
 # async: the executor never waits for an answer; sync: the loop waits (reproducible replays).
 PlannerMode = Literal["async", "sync"]
+# How a server takes structured output (hybrid_agent/planner/dialects.py), in the order tried.
+Dialect = Literal["json_schema", "json_object_schema", "json_object", "prompt"]
 
 
 @dataclass(frozen=True, kw_only=True)
 class Cadence:
     """When a planning loop asks and how it waits: every ``every_n`` steps (and on events),
-    ``mode`` async or sync, and in async mode ``deadline_s`` before the fallback answers."""
+    ``mode`` async or sync, in async mode ``deadline_s`` before the fallback answers, and at
+    the end ``finish_wait_s`` for a call still in flight (then it is recorded as abandoned)."""
 
     every_n: int = 100
     mode: PlannerMode = "async"
-    deadline_s: float = 2.0
+    deadline_s: float = 30.0
+    finish_wait_s: float = 30.0
 
     def __post_init__(self) -> None:
         if self.mode not in ("async", "sync"):
@@ -30,6 +34,8 @@ class Cadence:
             raise ValueError(f"every_n must be >= 1, not {self.every_n}")
         if not self.deadline_s > 0:
             raise ValueError(f"deadline_s must be > 0, not {self.deadline_s}")
+        if not self.finish_wait_s >= 0:
+            raise ValueError(f"finish_wait_s must be >= 0, not {self.finish_wait_s}")
 
 
 class PlannerOptions(BaseModel):
@@ -63,4 +69,5 @@ class PlannerOptions(BaseModel):
             every_n=self.every_n or defaults.every_n,
             mode=self.mode or defaults.mode,
             deadline_s=self.deadline_s or defaults.deadline_s,
+            finish_wait_s=defaults.finish_wait_s,
         )

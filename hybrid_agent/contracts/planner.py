@@ -15,7 +15,8 @@ from hybrid_agent.contracts.reward import RewardSpec
 from hybrid_agent.contracts.strategy import Strategy
 
 Capability = Literal["strategy", "reward_shaping", "curriculum", "analyze"]
-Outcome = Literal["ok", "repaired", "fallback"]
+# abandoned: still running when its episode, session or job ended (waited for, then given up)
+Outcome = Literal["ok", "repaired", "fallback", "abandoned"]
 
 T = TypeVar("T", bound=BaseModel)
 

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from hybrid_agent.contracts.base import Answer, Name
+from hybrid_agent.contracts.base import CLAMPS, Answer, Name
 
 MAX_REWARD_WEIGHT = 1000.0
 
@@ -47,7 +47,13 @@ class RewardSpec(Answer):
     clip: float | None = Field(
         None, gt=0, le=MAX_REWARD_WEIGHT, description="Clip the shaped reward to [-clip, clip]."
     )
-    gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount of the potential terms.")
+    gamma: float = Field(
+        0.99,
+        ge=0.0,
+        le=1.0,
+        description="Discount of the potential terms.",
+        json_schema_extra=CLAMPS,
+    )
     rationale: str = Field("", max_length=280)
 
     def combined(self, other: RewardSpec) -> RewardSpec:

@@ -8,9 +8,9 @@ from typing import Annotated, Literal
 
 from pydantic import Field
 
-from hybrid_agent.contracts.base import Answer, Name
+from hybrid_agent.contracts.base import CLAMPS, Answer, Name
 
-ActionBias = dict[Name, Annotated[float, Field(ge=-1.0, le=1.0)]]
+ActionBias = dict[Name, Annotated[float, Field(ge=-1.0, le=1.0, json_schema_extra=CLAMPS)]]
 Comparison = Literal["<", "<=", ">", ">=", "==", "!="]
 MAX_RULES = 8
 MAX_CONDITIONS = 4
@@ -70,7 +70,7 @@ class StrategyRule(Answer):
         None, min_length=1, max_length=32, description="Replaces allowed_actions; null = keep."
     )
     epsilon: float | None = Field(
-        None, ge=0.0, le=1.0, description="Replaces epsilon; null = keep."
+        None, ge=0.0, le=1.0, description="Replaces epsilon; null = keep.", json_schema_extra=CLAMPS
     )
     rationale: str = Field("", max_length=120)
 
@@ -92,11 +92,29 @@ class Lookahead(Answer):
     """
 
     when: list[Condition] = Field(min_length=1, max_length=MAX_CONDITIONS)
-    horizon: int = Field(16, ge=1, le=MAX_LOOKAHEAD_HORIZON, description="Steps played ahead.")
+    horizon: int = Field(
+        16,
+        ge=1,
+        le=MAX_LOOKAHEAD_HORIZON,
+        description="Steps played ahead.",
+        json_schema_extra=CLAMPS,
+    )
     probe_actions: list[Name] = Field(min_length=1, max_length=MAX_PROBE_ACTIONS)
     idle_action: Name = Field("NOOP", description="The action between and after probes.")
-    hold: int = Field(3, ge=1, le=MAX_PROBE_HOLD, description="Steps a probe action is held.")
-    max_wait: int = Field(4, ge=0, le=MAX_PROBE_WAIT, description="Longest wait before a probe.")
+    hold: int = Field(
+        3,
+        ge=1,
+        le=MAX_PROBE_HOLD,
+        description="Steps a probe action is held.",
+        json_schema_extra=CLAMPS,
+    )
+    max_wait: int = Field(
+        4,
+        ge=0,
+        le=MAX_PROBE_WAIT,
+        description="Longest wait before a probe.",
+        json_schema_extra=CLAMPS,
+    )
     rationale: str = Field("", max_length=120)
 
 
@@ -131,7 +149,9 @@ class Strategy(Answer):
     allowed_actions: list[Name] | None = Field(
         None, min_length=1, max_length=32, description="Only these actions may be taken."
     )
-    epsilon: float | None = Field(None, ge=0.0, le=1.0, description="Exploration override.")
+    epsilon: float | None = Field(
+        None, ge=0.0, le=1.0, description="Exploration override.", json_schema_extra=CLAMPS
+    )
     rules: list[StrategyRule] = Field(
         default_factory=list,
         max_length=MAX_RULES,
@@ -141,7 +161,13 @@ class Strategy(Answer):
     lookahead: Lookahead | None = Field(
         None, description="Check actions on a copy of the game while its conditions hold."
     )
-    horizon: int = Field(100, ge=1, le=100_000, description="Steps this strategy is meant for.")
+    horizon: int = Field(
+        100,
+        ge=1,
+        le=100_000,
+        description="Steps this strategy is meant for.",
+        json_schema_extra=CLAMPS,
+    )
     rationale: str = Field("", max_length=280, description="Why, in one or two sentences.")
 
     def problems(

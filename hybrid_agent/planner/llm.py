@@ -9,9 +9,13 @@ One planner call goes like this (every step recorded in its :class:`PlannerCall`
    all the episodes, sessions and analyses of a service share them). It never waits for one:
    with every slot taken it answers with rules at once, ``busy``, and no HTTP is sent. The
    slot is held until the call ends, retries and re-ask included.
-3. Request with ``response_format`` ``json_schema`` (strict; see :mod:`.wire`). A 400 answer
-   means the server lacks schema support: the same request goes again as ``json_object`` with
-   the schema in the system prompt, and once that works the instance keeps using JSON mode.
+3. Request in the endpoint's structured-output dialect (:mod:`.dialects`): ``json_schema``
+   (strict; see :mod:`.wire`), then ``json_object`` with the schema (llama-cpp-python), plain
+   ``json_object`` and prompt-only, each tried when an error reply *means* the previous form is
+   not supported; what worked is remembered per endpoint, and ``planner.dialect`` pins one. A
+   context-length error is not a rejection: the context size it states is remembered and the
+   prompt's history trimmed to fit (at most ``MAX_TRIMS`` times). ``max_tokens`` is derived
+   per answer kind from its schema (:mod:`.budget`) unless set.
 4. 429, 5xx and timeouts are retried up to ``max_retries`` times, waiting ``Retry-After``
    (seconds or an HTTP date) or a short backoff; a wait longer than ``max_retry_wait_s`` falls
    back at once. Each HTTP request has the deadline ``timeout_s``.
@@ -24,11 +28,16 @@ One planner call goes like this (every step recorded in its :class:`PlannerCall`
 
 A fallback answers with the rules planner's answer for the same input. Fallback reasons:
 ``budget``, ``busy: ...``, ``timeout``, ``rate_limited``, ``server_error: <status>``,
-``retry_after_too_long: ...``, ``unreachable: ...``, ``http_<status>: ...``, ``refusal: ...``,
-``bad_response: ...``, ``invalid: ...``.
+``retry_after_too_long: ...``, ``unreachable: ...``, ``http_<status>: ...``, ``dialect: ...``
+(no form of structured output accepted), ``context: ...`` (the prompt can't be made to fit),
+``refusal: ...``, ``bad_response: ...``, ``invalid: ...``.
 
-Worst case, one call takes ``2 * (max_retries + 1)`` requests of up to ``timeout_s`` each, plus
-the retry waits; in async mode the agent never waits for it (it runs off the step path,
+The HTTP client is not closed under a running call: :meth:`LLMPlanner.close` during a call
+leaves it to the last running call to close.
+
+Worst case, one call takes ``2 * (max_retries + 1 + len(DIALECTS) + MAX_TRIMS)`` requests of
+up to ``timeout_s`` each, plus the retry waits (the dialects and trims are paid once per
+endpoint); in async mode the agent never waits for it (it runs off the step path,
 ARCHITECTURE.md rule 2).
 """
 
@@ -68,6 +77,7 @@ from hybrid_agent.contracts import (
     schema_hash,
 )
 from hybrid_agent.planner import prompts
+from hybrid_agent.planner.budget import MIN_ANSWER_TOKENS, PROMPT_CHARS_PER_TOKEN, answer_tokens
 from hybrid_agent.planner.cache import ReplyCache, cache_key
 from hybrid_agent.planner.checks import (
     analysis_problems,
@@ -75,15 +85,27 @@ from hybrid_agent.planner.checks import (
     reward_problems,
     strategy_problems,
 )
+from hybrid_agent.planner.dialects import (
+    DIALECTS,
+    ENDPOINTS,
+    Dialect,
+    Endpoint,
+    error_text,
+    read_error,
+    response_format,
+    schema_in_prompt,
+)
 from hybrid_agent.planner.feature_schema import narrow_to_features
 from hybrid_agent.planner.rules import RulesPlanner
-from hybrid_agent.planner.wire import WireError, from_wire, wire_schema
+from hybrid_agent.planner.wire import WireError, from_wire, inlined_schema, wire_schema
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T", bound=BaseModel)
 
 BACKOFF_S = 0.25  # first wait when a 429/5xx carries no Retry-After; doubles per retry
+MAX_TRIMS = 3  # prompt trims after context-length errors, per answer
+CONTEXT_MARGIN = 32  # tokens kept free besides the prompt and the answer (chat template)
 
 
 class _Fallback(Exception):
@@ -233,18 +255,45 @@ class LLMPlanner:
         self._client = client or httpx.Client(headers=headers, timeout=settings.timeout_s)
         self._url = settings.base_url.rstrip("/") + "/chat/completions"
         self._lock = threading.Lock()
-        self._schema_supported = True
+        self._running = 0  # calls using the HTTP client now
+        self._closing = False  # close() was called while calls ran: the last one closes
         self.calls_used = 0
         self.tokens_used = 0
 
     @property
-    def schema_supported(self) -> bool:
-        """False once the server rejected ``json_schema`` and answered in JSON mode."""
-        return self._schema_supported
+    def endpoint(self) -> Endpoint:
+        """What is known of this planner's endpoint: the dialect that worked, its context."""
+        return ENDPOINTS.get(self.settings.base_url, self.settings.model)
+
+    @property
+    def running(self) -> int:
+        """Calls of this planner in flight now."""
+        with self._lock:
+            return self._running
 
     def close(self) -> None:
+        """Release the HTTP client. A call still running keeps it until it ends (closing the
+        client under it would turn its answer into an error); the last call closes it then."""
+        with self._lock:
+            self._closing = True
+            idle = self._running == 0
+        if idle:
+            self._close_client()
+
+    def _close_client(self) -> None:
         if self._own_client:
             self._client.close()
+
+    def _enter(self) -> None:
+        with self._lock:
+            self._running += 1
+
+    def _leave(self) -> None:
+        with self._lock:
+            self._running -= 1
+            last = self._closing and self._running == 0
+        if last:
+            self._close_client()
 
     # ------------------------------------------------------------------ capabilities
 
@@ -321,6 +370,7 @@ class LLMPlanner:
             )
             log.info("llm planner %s answered with rules: %s", capability, reason)
         else:
+            self._enter()
             try:
                 value, outcome = self._ask(answer_model, messages, schema, check, tally)
             except _Fallback as e:
@@ -333,6 +383,7 @@ class LLMPlanner:
             else:
                 self._remember(key, value)
             finally:
+                self._leave()
                 self.slots.give_back()
         call = PlannerCall(
             capability=capability,
@@ -367,7 +418,7 @@ class LLMPlanner:
         check: Callable[[T], list[str]],
         tally: _Tally,
     ) -> tuple[T, Outcome]:
-        reply = self._complete(answer_model.__name__, messages, schema, tally)
+        reply = self._complete(answer_model, messages, schema, tally)
         try:
             return _parse(reply, answer_model, check), "ok"
         except _Invalid as e:
@@ -377,7 +428,7 @@ class LLMPlanner:
             {"role": "assistant", "content": reply.content},
             prompts.repair_message(error),
         ]
-        reply = self._complete(answer_model.__name__, again, schema, tally)
+        reply = self._complete(answer_model, again, schema, tally)
         try:
             return _parse(reply, answer_model, check), "repaired"
         except _Invalid as e:
@@ -386,37 +437,71 @@ class LLMPlanner:
     # ------------------------------------------------------------------ HTTP
 
     def _complete(
-        self, name: str, messages: list[prompts.Message], schema: dict[str, Any], tally: _Tally
+        self,
+        answer_model: type[BaseModel],
+        messages: list[prompts.Message],
+        schema: dict[str, Any],
+        tally: _Tally,
     ) -> _Reply:
-        """One answer from the endpoint, with the retries and the JSON-mode downgrade."""
+        """One answer from the endpoint: the dialects in turn, the prompt trimmed to the
+        context, and the retries of transient errors."""
         s = self.settings
-        json_mode = not self._schema_supported
-        retries = 0
+        known = self.endpoint
+        dialects = _dialects(s.dialect, known.dialect)
+        at, retries, trims = 0, 0, 0
+        max_tokens = s.max_tokens or answer_tokens(inlined_schema(answer_model))
         while True:
+            dialect = dialects[at]
+            sent = prompts.with_schema(messages, schema) if schema_in_prompt(dialect) else messages
+            n_ctx = s.context_tokens or known.n_ctx
+            # the answer gets at most half a known context; the prompt's history is trimmed to
+            # the rest, and only when even that can't fit does the answer get less
+            budget = min(max_tokens, n_ctx // 2) if n_ctx else max_tokens
+            fitted = self._fit(sent, known, budget)
+            if fitted is None and budget > MIN_ANSWER_TOKENS:
+                budget = MIN_ANSWER_TOKENS
+                fitted = self._fit(sent, known, budget)
+            if fitted is None:
+                raise _Fallback(
+                    f"context: the prompt does not fit the endpoint's {n_ctx} tokens "
+                    "even with its history trimmed"
+                )
             self._spend_call()
             tally.attempts += 1
             wait: float | None = None
+            body = self._body(answer_model.__name__, fitted, schema, dialect, budget)
             try:
-                body = self._body(name, messages, schema, json_mode)
                 with self._client.stream("POST", self._url, json=body) as resp:
                     status, headers = resp.status_code, resp.headers
                     raw = _bounded_body(resp, limit=s.max_reply_bytes, deadline_s=s.timeout_s)
             except httpx.TimeoutException:
                 reason = "timeout"
-            except (httpx.HTTPError, httpx.InvalidURL) as e:  # refused, reset, bad URL
+            except (httpx.HTTPError, httpx.InvalidURL, RuntimeError) as e:
+                # refused, reset, bad URL; RuntimeError: a client closed by its owner
                 raise _Fallback(f"unreachable: {type(e).__name__}: {e}") from None
             else:
                 if status == 200:
                     reply = self._read(raw, tally)
-                    if json_mode and self._schema_supported:
-                        log.info("%s lacks json_schema support; using JSON mode", s.base_url)
-                        self._schema_supported = False
+                    if known.dialect != dialect:
+                        log.info("%s answers in the %s dialect", s.base_url, dialect)
+                        ENDPOINTS.update(s.base_url, s.model, dialect=dialect)
                     return reply
-                if status == 400 and not json_mode:
-                    json_mode = True
+                text = error_text(raw)
+                reading = read_error(status, text)
+                if reading.kind == "context":
+                    trims += 1
+                    if trims > MAX_TRIMS:
+                        raise _Fallback(f"context: still too long after {MAX_TRIMS} trims: {text}")
+                    known = self._learn_context(reading.n_ctx, reading.prompt_tokens, fitted)
                     continue
+                if reading.kind == "dialect" and at + 1 < len(dialects):
+                    log.info("%s rejects the %s dialect: %s", s.base_url, dialect, text[:200])
+                    at += 1
+                    continue
+                if reading.kind == "dialect":
+                    raise _Fallback(f"dialect: {dialect} rejected ({status}): {text}")
                 if status != 429 and status < 500:
-                    raise _Fallback(f"http_{status}: {_error_text(raw)}")
+                    raise _Fallback(f"http_{status}: {text}")
                 reason = "rate_limited" if status == 429 else f"server_error: {status}"
                 wait = retry_after_s(headers.get("retry-after"))
             if retries >= s.max_retries:
@@ -428,6 +513,40 @@ class LLMPlanner:
             time.sleep(min(BACKOFF_S * 2**retries, s.max_retry_wait_s) if wait is None else wait)
             retries += 1
 
+    def _fit(
+        self, messages: list[prompts.Message], known: Endpoint, max_tokens: int
+    ) -> list[prompts.Message] | None:
+        """``messages`` trimmed to the endpoint's context (as is while it is not known)."""
+        n_ctx = self.settings.context_tokens or known.n_ctx
+        if n_ctx is None:
+            return messages
+        room = n_ctx - max_tokens - CONTEXT_MARGIN
+        if room <= 0:
+            return None
+        return prompts.fit(messages, int(room * (known.chars_per_token or PROMPT_CHARS_PER_TOKEN)))
+
+    def _learn_context(
+        self, n_ctx: int | None, prompt_tokens: int | None, sent: list[prompts.Message]
+    ) -> Endpoint:
+        """Remember what a context-length error said; the next try is trimmed to it."""
+        s = self.settings
+        known = self.endpoint
+        changes: dict[str, Any] = {}
+        if n_ctx is not None:
+            changes["n_ctx"] = n_ctx
+        elif known.n_ctx is None and s.context_tokens is None:
+            raise _Fallback(
+                "context: the prompt is too long and the endpoint's context size is "
+                "not known (set planner.context_tokens)"
+            )
+        if prompt_tokens:
+            changes["chars_per_token"] = max(0.5, prompts.size(sent) / prompt_tokens)
+        elif known.chars_per_token is not None:
+            # the estimate was too generous: count fewer characters per token from now on
+            changes["chars_per_token"] = max(0.5, known.chars_per_token * 0.75)
+        ENDPOINTS.update(s.base_url, s.model, **changes)
+        return self.endpoint
+
     def _spend_call(self) -> None:
         s = self.settings
         with self._lock:
@@ -438,25 +557,25 @@ class LLMPlanner:
             self.calls_used += 1
 
     def _body(
-        self, name: str, messages: list[prompts.Message], schema: dict[str, Any], json_mode: bool
+        self,
+        name: str,
+        messages: list[prompts.Message],
+        schema: dict[str, Any],
+        dialect: Dialect,
+        max_tokens: int,
     ) -> dict[str, Any]:
         s = self.settings
         body: dict[str, Any] = {
             "model": s.model,
+            "messages": messages,
             "temperature": s.temperature,
-            "max_tokens": s.max_tokens,
+            "max_tokens": max_tokens,
         }
         if s.seed is not None:
             body["seed"] = s.seed
-        if json_mode:
-            body["messages"] = prompts.with_schema(messages, schema)
-            body["response_format"] = {"type": "json_object"}
-        else:
-            body["messages"] = messages
-            body["response_format"] = {
-                "type": "json_schema",
-                "json_schema": {"name": name, "strict": True, "schema": schema},
-            }
+        fmt = response_format(dialect, name, schema)
+        if fmt is not None:
+            body["response_format"] = fmt
         return body
 
     def _read(self, raw: bytes, tally: _Tally) -> _Reply:
@@ -475,6 +594,14 @@ class LLMPlanner:
         return _Reply(content if isinstance(content, str) else "", choice.get("finish_reason"))
 
 
+def _dialects(setting: str, known: Dialect | None) -> list[Dialect]:
+    """The dialects to try, in order: the pinned one alone, else from the one that worked."""
+    if setting != "auto":
+        return [setting]  # type: ignore[list-item]
+    start = DIALECTS.index(known) if known is not None else 0
+    return list(DIALECTS[start:])
+
+
 def _parse(reply: _Reply, answer_model: type[T], check: Callable[[T], list[str]]) -> T:
     if reply.finish_reason == "length":
         raise _Invalid("the answer was cut off at the token limit; give a shorter answer")
@@ -482,7 +609,9 @@ def _parse(reply: _Reply, answer_model: type[T], check: Callable[[T], list[str]]
     if text.startswith("```"):  # some JSON-mode servers still fence their answer
         text = text.strip("`").removeprefix("json").strip()
     try:
-        data = _loads(text)
+        # strict=False: raw control characters (a newline) inside a string are accepted, as
+        # small models write them; the value is validated and bounded all the same
+        data = _loads(text, strict=False)
     except ValueError as e:
         raise _Invalid(f"not valid JSON ({e})") from None
     except RecursionError:
@@ -513,13 +642,13 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not a JSON number")
 
 
-def _loads(raw: str | bytes) -> Any:
+def _loads(raw: str | bytes, *, strict: bool = True) -> Any:
     """``json.loads`` without Python's extensions: ``NaN`` and ``Infinity`` are errors.
 
     Numbers too large for a float (``1e999``) still parse, as infinity: the answer models
     reject non-finite numbers (``allow_inf_nan=False``). Deep nesting raises RecursionError.
     """
-    return json.loads(raw, parse_constant=_reject_constant)
+    return json.loads(raw, parse_constant=_reject_constant, strict=strict)
 
 
 def _bounded_body(resp: httpx.Response, *, limit: int, deadline_s: float) -> bytes:
@@ -540,11 +669,3 @@ def _bounded_body(resp: httpx.Response, *, limit: int, deadline_s: float) -> byt
             raise httpx.ReadTimeout("reply took longer than timeout_s", request=resp.request)
         chunks.append(chunk)
     return b"".join(chunks)
-
-
-def _error_text(raw: bytes) -> str:
-    try:
-        message = _loads(raw)["error"]["message"]
-    except (ValueError, KeyError, TypeError, RecursionError):
-        message = raw[:400].decode("utf-8", errors="replace")
-    return str(message)[:200]

@@ -13,6 +13,11 @@ pydantic schema of every answer model is rewritten into that subset:
 - length bounds of strings, which some servers reject in strict mode, move into the
   description; numeric ranges, patterns, enums and array sizes stay.
 
+Not every server enforces numeric ranges while decoding (llama-cpp-python's grammar doesn't),
+so :func:`from_wire` clamps the numbers of fields whose contract marks them as clamping
+(``x-clamp``, see ``contracts/base.py``); any other out-of-range number is left for pydantic to
+reject, with the reason.
+
 :func:`from_wire` undoes this on a parsed reply (guided by the original schema) before pydantic
 validates it against the real model, which stays the only authority on what is valid. It also
 accepts plain maps where pairs were asked for, so JSON-mode servers answering in the model's own
@@ -22,6 +27,7 @@ shape work too.
 from __future__ import annotations
 
 import copy
+import math
 from functools import cache
 from typing import Any
 
@@ -188,6 +194,10 @@ def _branch(value: Any, node: Schema) -> Schema | None:
 def _unwire(value: Any, node: Schema) -> Any:
     if "anyOf" in node:
         branch = _branch(value, node)
+        if branch is not None and node.get(
+            "x-clamp"
+        ):  # pydantic marks the optional, not its branch
+            branch = {**branch, "x-clamp": True}
         return value if branch is None else _unwire(value, branch)
     if _is_map(node):
         _, value_schema = _map_parts(node)
@@ -212,6 +222,20 @@ def _unwire(value: Any, node: Schema) -> Any:
         }
     if node.get("type") == "array" and isinstance(value, list):
         return [_unwire(v, node.get("items", {})) for v in value]
+    if node.get("x-clamp") and isinstance(value, int | float) and not isinstance(value, bool):
+        return _clamped(value, node)
+    return value
+
+
+def _clamped(value: float, node: Schema) -> float:
+    """``value`` within the node's bounds (its contract marks it as clamping, base.CLAMPS)."""
+    if not math.isfinite(value):  # 1e999 parses as inf: invalid, not "the most allowed"
+        return value
+    low, high = node.get("minimum"), node.get("maximum")
+    if low is not None and value < low:
+        return type(value)(low)
+    if high is not None and value > high:
+        return type(value)(high)
     return value
 
 
