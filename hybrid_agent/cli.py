@@ -1,4 +1,5 @@
-"""``hybrid-agent train | play | analyze`` (the console script, ``api.cli``, adds ``serve``).
+"""``hybrid-agent train | play | analyze | planner`` (``api.cli``, the console script, adds
+``serve``).
 
 Each subcommand lives in its own module exposing ``HELP``, ``add_arguments(parser)`` and
 ``run(args) -> int``. Command modules import only argparse-level things at the top and do their
@@ -18,6 +19,7 @@ COMMANDS = {
     "train": "hybrid_agent.training.train_command",
     "play": "hybrid_agent.training.play_command",
     "analyze": "hybrid_agent.analysis.analyze_command",
+    "planner": "hybrid_agent.planner.check_command",
 }
 
 

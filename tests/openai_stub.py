@@ -126,6 +126,8 @@ class OpenAIStub:
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
         self.port = 0
+        self.models = ["stub-model"]  # what GET .../models lists
+        self.props: dict[str, Any] | None = None  # GET /props (llama-server), when set
 
     @property
     def base_url(self) -> str:
@@ -177,9 +179,21 @@ class OpenAIStub:
             return Response(reply.body, reply.status, reply.headers, media_type="application/json")
         return JSONResponse(reply.body, reply.status, reply.headers)
 
+    async def _models(self, request: Request) -> Response:
+        return JSONResponse({"object": "list", "data": [{"id": m} for m in self.models]})
+
+    async def _props(self, request: Request) -> Response:
+        if self.props is None:
+            return JSONResponse({"error": "not found"}, 404)
+        return JSONResponse(self.props)
+
     def start(self) -> OpenAIStub:
-        route = Route("/{prefix:path}/chat/completions", self._chat, methods=["POST"])
-        app = Starlette(routes=[route])
+        routes = [
+            Route("/{prefix:path}/chat/completions", self._chat, methods=["POST"]),
+            Route("/{prefix:path}/models", self._models, methods=["GET"]),
+            Route("/props", self._props, methods=["GET"]),
+        ]
+        app = Starlette(routes=routes)
         # Bind the socket ourselves so the port is known before the server thread runs.
         # proto=IPPROTO_TCP, as asyncio needs it to set TCP_NODELAY on accepted connections
         # (without it, Nagle + delayed ACK add ~40 ms to every reply).
@@ -221,3 +235,56 @@ def openai_stub_fixture() -> Iterator[OpenAIStub]:
     """A fresh, running stub per test."""
     with OpenAIStub() as stub:
         yield stub
+
+
+# ------------------------------------------------------------------ servers of one dialect
+
+# Minimal valid answers per answer kind, told apart by the task line of the system prompt.
+_ANSWERS = {
+    "Task: choose a strategy": {"horizon": 50, "rationale": "hold"},
+    "Task: design reward shaping": {"terms": []},
+    "Task: design a training curriculum": {"stages": [{"name": "all", "budget_steps": 1000}]},
+    "Task: explain the failures": {"narrative": "nothing stood out"},
+}
+# How servers of each dialect answer a request in another one (status, message)
+_REJECTIONS = {
+    "json_schema": (400, "response_format: json_object is not supported, use json_schema"),
+    "json_object_schema": (
+        500,
+        "1 validation error for CreateChatCompletionRequest\nresponse_format.type\n"
+        "  Input should be 'text' or 'json_object'",
+    ),
+    "json_object": (400, "Unsupported response_format: json_schema"),
+    "prompt": (422, "response_format is not supported by this server"),
+}
+
+
+def _dialect_of(body: dict[str, Any]) -> str:
+    fmt = body.get("response_format")
+    if fmt is None:
+        return "prompt"
+    if fmt.get("type") == "json_schema":
+        return "json_schema"
+    return "json_object_schema" if "schema" in fmt else "json_object"
+
+
+def dialect_server(dialect: str) -> ReplyFn:
+    """A server that speaks only ``dialect`` (rejecting the others the way such servers do)
+    and answers every answer kind with a minimal valid answer."""
+    accepts = {
+        # llama-cpp-python takes plain json_object too; OpenAI-style servers take json_object
+        "json_object_schema": {"json_object_schema", "json_object", "prompt"},
+        "json_object": {"json_object", "prompt"},
+        "json_schema": {"json_schema", "json_object", "prompt"},
+        "prompt": {"prompt"},
+    }[dialect]
+
+    def reply(body: dict[str, Any]) -> Reply:
+        if _dialect_of(body) not in accepts:
+            status, message = _REJECTIONS[dialect]
+            return error_reply(status, message)
+        system = body.get("messages", [{}])[0].get("content", "")
+        answer = next((a for task, a in _ANSWERS.items() if task in system), {})
+        return chat_reply(answer, prompt_tokens=len(system) // 4, completion_tokens=12)
+
+    return reply

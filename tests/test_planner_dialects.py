@@ -22,7 +22,7 @@ from hybrid_agent.config import PlannerSettings
 from hybrid_agent.contracts import EpisodeDigest, PlanningContext, Strategy
 from hybrid_agent.planner import LLMPlanner, RulesPlanner
 from hybrid_agent.planner.dialects import DIALECTS, read_error
-from hybrid_agent.planner.feature_schema import narrow_to_features
+from hybrid_agent.planner.narrow import narrow_to_context
 from hybrid_agent.planner.prompts import HISTORY, analysis_messages, fit, size, strategy_messages
 from hybrid_agent.planner.wire import to_wire, wire_schema
 
@@ -35,7 +35,7 @@ CTX = PlanningContext(
     recent_rewards=[1.0] * 64,
 )
 GOOD = Strategy(action_bias={"LEFT": 0.2}, horizon=50, rationale="lean left")
-SENT_SCHEMA = narrow_to_features(wire_schema(Strategy), CTX)
+SENT_SCHEMA = narrow_to_context(wire_schema(Strategy), CTX)
 
 # llama-cpp-python 0.3.36 on response_format json_schema (a 500, from its pydantic model)
 LLAMA_CPP_PYTHON_REJECTS = (

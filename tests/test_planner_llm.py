@@ -45,8 +45,8 @@ from hybrid_agent.contracts import (
 )
 from hybrid_agent.planner import LLMPlanner, RulesPlanner
 from hybrid_agent.planner.budget import answer_tokens
-from hybrid_agent.planner.feature_schema import narrow_to_features
 from hybrid_agent.planner.llm import retry_after_s
+from hybrid_agent.planner.narrow import narrow_to_context
 from hybrid_agent.planner.wire import inlined_schema, to_wire, wire_schema
 
 PINBALL_ACTIONS = ["NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN", "UPFIRE", "RIGHTFIRE", "LEFTFIRE"]
@@ -188,7 +188,7 @@ def test_valid_answer_for_each_capability(
     assert fmt["type"] == "json_schema" and fmt["json_schema"]["strict"] is True
     expected = wire_schema(type(answer))
     if capability == "strategy":  # the rule features are narrowed to the context's
-        expected = narrow_to_features(expected, data)
+        expected = narrow_to_context(expected, data)
     assert fmt["json_schema"]["schema"] == expected
     system, user = body["messages"]
     assert system["role"] == "system" and user["role"] == "user"
@@ -217,6 +217,34 @@ def test_strategy_schema_names_the_features_and_their_ranges(openai_stub: OpenAI
     # The shared wire schema is untouched (a fresh copy is narrowed per request).
     plain = wire_schema(Strategy)["properties"]["rules"]["anyOf"][0]["items"]
     assert "enum" not in plain["properties"]["when"]["items"]["properties"]["feature"]
+
+
+def test_strategy_schema_names_only_the_actions_and_skills_of_the_request(
+    openai_stub: OpenAIStub,
+) -> None:
+    openai_stub.script(chat_reply(to_wire(GOOD_STRATEGY)), chat_reply(to_wire(Strategy())))
+    planner = make(openai_stub)
+    planner.strategy(CTX)
+    planner.strategy(CTX.model_copy(update={"skills": []}))
+    first, second = (
+        r.body["response_format"]["json_schema"]["schema"] for r in openai_stub.requests
+    )
+    props = first["properties"]
+    bias = next(n for n in props["action_bias"]["anyOf"] if n.get("type") == "array")
+    assert bias["items"]["properties"]["key"]["enum"] == PINBALL_ACTIONS
+    allowed = next(n for n in props["allowed_actions"]["anyOf"] if n.get("type") == "array")
+    assert allowed["items"]["enum"] == PINBALL_ACTIONS
+    look = next(n for n in props["lookahead"]["anyOf"] if n.get("type") == "object")
+    assert look["properties"]["probe_actions"]["items"]["enum"] == PINBALL_ACTIONS
+    assert look["properties"]["idle_action"]["enum"] == PINBALL_ACTIONS
+    rules = next(n for n in props["rules"]["anyOf"] if n.get("type") == "array")
+    rule_bias = rules["items"]["properties"]["action_bias"]
+    pairs = next(n for n in rule_bias["anyOf"] if n.get("type") == "array")
+    assert pairs["items"]["properties"]["key"]["enum"] == PINBALL_ACTIONS
+    skill = next(n for n in props["skill"]["anyOf"] if n.get("type") == "string")
+    assert skill["enum"] == ["survive"] and "pattern" not in skill
+    # without skills in the registry the only valid skill is null
+    assert second["properties"]["skill"]["type"] == "null"
 
 
 def test_strategy_call_records_the_step_and_sends_the_api_key(openai_stub: OpenAIStub) -> None:

@@ -95,7 +95,7 @@ from hybrid_agent.planner.dialects import (
     response_format,
     schema_in_prompt,
 )
-from hybrid_agent.planner.feature_schema import narrow_to_features
+from hybrid_agent.planner.narrow import narrow_to_context
 from hybrid_agent.planner.rules import RulesPlanner
 from hybrid_agent.planner.wire import WireError, from_wire, inlined_schema, wire_schema
 
@@ -305,7 +305,7 @@ class LLMPlanner:
             check=lambda answer: strategy_problems(answer, ctx),
             fallback=lambda: self.rules.strategy(ctx).value,
             step=ctx.step,
-            narrow=lambda schema: narrow_to_features(schema, ctx),
+            narrow=lambda schema: narrow_to_context(schema, ctx),
         )
 
     def reward_shaping(self, task: TaskInfo) -> Planned[RewardSpec]:
