@@ -65,6 +65,12 @@ class LlamaServer:
             self.process.send_signal(signal.SIGKILL)
         self.process.wait()
 
+    def completions_served(self) -> int:
+        """Chat completions the server has answered, whatever the status (its access log)."""
+        if not self.log_path.exists():
+            return 0
+        return self.log_path.read_text(errors="replace").count('"POST /v1/chat/completions ')
+
     def log_tail(self, chars: int = LOG_TAIL_CHARS) -> str:
         text = self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
         return text[-chars:]

@@ -17,7 +17,7 @@ from fastapi import APIRouter, FastAPI, Header, Query, Response
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 
-from api.deps import SettingsDep, StoreDep
+from api.deps import MetricsDep, SettingsDep, StoreDep
 from api.errors import ProblemError, field_error, not_found, problem_responses
 from api.params import LIST_DEFAULT, AnalysisId, ListLimit, Offset
 from hybrid_agent.analysis.render_html import CSP, render_html
@@ -117,7 +117,9 @@ def _body(report: Report) -> dict[str, Any]:
     response_model=AnalysisPublic,
     responses=problem_responses(404, 409, 422),
 )
-def create_analysis(body: AnalysisCreate, store: StoreDep, settings: SettingsDep) -> JSONResponse:
+def create_analysis(
+    body: AnalysisCreate, store: StoreDep, settings: SettingsDep, metrics: MetricsDep
+) -> JSONResponse:
     """Analyse episodes: measured findings, the planner's narrative and suggestions, plots."""
     selection = EpisodeSelection.model_validate(
         body.model_dump(include={"episode_ids", "model", "env_id", "last"})
@@ -129,6 +131,7 @@ def create_analysis(body: AnalysisCreate, store: StoreDep, settings: SettingsDep
         kind = {404: "not-found", 409: "conflict"}.get(e.status, "validation-error")
         errors = [field_error(f"body.{e.field}", e.message)]
         raise ProblemError(e.status, str(e), kind=kind, errors=errors) from None
+    metrics.count_planner_call(report.planner_call)  # counted like an episode's calls
     out = _body(report)
     return JSONResponse(out, status_code=201, headers={"Location": out["links"]["self"]})
 
