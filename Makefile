@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test lint chromium firefox postgresql clean
+.PHONY: install run test lint chromium firefox postgresql llm-server clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -45,7 +45,15 @@ postgresql:
 	  [ "$$(id -u)" != 0 ] || { apt-get update -q && \
 	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q postgresql; }
 
-test: lint chromium firefox postgresql
+# The LLM planner's tests against a real server use llama-cpp-python's (the `llm-server` extra).
+# It compiles llama.cpp on first install (~7-12 min on 2 cores; pip caches the wheel). Where it
+# can't be built, those tests skip, saying how to install it.
+llm-server: $(STAMP)
+	@$(PY) -c "import llama_cpp.server.app, gguf" 2>/dev/null || \
+	  $(PY) -m pip install -q -e ".[llm-server]" || \
+	  echo "llm-server: llama-cpp-python did not install; tests/test_llm_server.py will skip"
+
+test: lint chromium firefox postgresql llm-server
 	$(VENV)/bin/pytest
 
 clean:

@@ -98,7 +98,7 @@ def _text(report: Any) -> str:
     if report.dialects:
         lines += ["", f"{'dialect':<20} {'accepted':<9} {'ms':>8}  detail"]
         for d in report.dialects:
-            detail = d.call.fallback_reason or d.call.outcome
+            detail = " ".join((d.call.fallback_reason or d.call.outcome).split())  # one line
             ms = f"{d.call.latency_ms:8.0f}"
             lines.append(f"{d.dialect:<20} {'yes' if d.accepted else 'no':<9} {ms}  {detail[:90]}")
     if report.calls:
@@ -108,7 +108,7 @@ def _text(report: Any) -> str:
         ]
         for c in report.calls:
             tokens = f"{_n(c.prompt_tokens):>7} {_n(c.completion_tokens):>7}"
-            detail = (c.fallback_reason or "")[:80]
+            detail = " ".join((c.fallback_reason or "").split())[:80]
             lines.append(
                 f"{c.capability:<16} {c.outcome:<9} {c.latency_ms:8.0f} {tokens}  {detail}"
             )
