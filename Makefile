@@ -1,6 +1,10 @@
 # Two commands on a fresh machine: `make run` (the main job) and `make test`.
-# Both create .venv, install torch==2.13.0 first (a CPU wheel; a bare `torch` would pull
-# a multi-GB CUDA build) and then the project with its extras.
+# Both create .venv, install torch==2.13.0 first and then the project with its extras. From a
+# stock PyPI index on Linux that pin is the multi-GB CUDA build; pip takes the CPU build only
+# where one is on hand (a local wheel directory, say). For the CPU build, install it first from
+# PyTorch's CPU index (make then finds the pin satisfied):
+#   python3 -m venv .venv && .venv/bin/pip install torch==2.13.0 \
+#       --index-url https://download.pytorch.org/whl/cpu
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed

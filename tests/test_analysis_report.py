@@ -157,7 +157,8 @@ def test_markdown_escapes_text_from_the_planner(pinball: EpisodeRecord) -> None:
 def test_html_escapes_text_from_the_planner(pinball: EpisodeRecord) -> None:
     html = render_html(hostile(pinball))
     assert "<script>" not in html and "&lt;script&gt;alert(1)&lt;/script&gt;" in html
-    assert 'http-equiv="Content-Security-Policy"' in html and "default-src &#x27;none&#x27;" in html
+    # the CSP's quotes are escaped as Jinja2 (markupsafe) spells them: ' is &#39;
+    assert 'http-equiv="Content-Security-Policy"' in html and "default-src &#39;none&#39;" in html
 
 
 # --------------------------------------------------------------------------- LLM backend
