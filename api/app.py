@@ -37,6 +37,7 @@ from hybrid_agent.store import (
     open_store,
 )
 from hybrid_agent.store.episodes import new_owner
+from hybrid_agent.store.errors import describe, unavailable
 
 log = logging.getLogger(__name__)
 VIDEO_PINBALL = "ALE/VideoPinball-v5"
@@ -47,9 +48,10 @@ def _operation_id(route: APIRoute) -> str:
     return route.name
 
 
-async def _keep_lease(store: Store, owner: str, lease_s: float) -> None:
-    """Renew this instance's lease, and fail the episodes of instances whose lease ran out
-    (another host's, or one killed without its shutdown): store/instances.py."""
+async def _keep_lease(store: Store, owner: str, lease_s: float, runner: EpisodeRunner) -> None:
+    """Renew this instance's lease, fail the episodes of instances whose lease ran out
+    (another host's, or one killed without its shutdown: store/instances.py), and this
+    instance's own episodes that none of its workers holds any more (``runner.sweep``)."""
     instances, episodes = InstanceRepository(store), EpisodeRepository(store)
     while True:
         await asyncio.sleep(lease_s / 3)
@@ -59,8 +61,12 @@ async def _keep_lease(store: Store, owner: str, lease_s: float) -> None:
             if failed:
                 log.info("%d episodes of instances whose lease expired failed", failed)
             await asyncio.to_thread(instances.forget_expired, lease_s=lease_s)
-        except Exception:  # a passing database error must not end the lease for good
-            log.exception("renewing the instance lease failed")
+            await asyncio.to_thread(runner.sweep)
+        except Exception as e:  # a passing database error must not end the lease for good
+            if unavailable(e):  # one line per renewal, not a traceback
+                log.warning("renewing the instance lease: store unavailable (%s)", describe(e))
+            else:
+                log.exception("renewing the instance lease failed")
 
 
 async def _expire_sessions(sessions: SessionManager, metrics: Metrics) -> None:
@@ -121,7 +127,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         else None
     )
     expiry = asyncio.create_task(_expire_sessions(sessions, app.state.metrics))
-    lease = asyncio.create_task(_keep_lease(store, owner, settings.instance_lease_s))
+    lease = asyncio.create_task(_keep_lease(store, owner, settings.instance_lease_s, runner))
     try:
         async with AsyncExitStack() as hooks:
             for hook in LIFESPANS:

@@ -20,7 +20,10 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field, ValidationError
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from hybrid_agent.store.errors import RETRY_AFTER_S, StoreUnavailable, describe, unavailable
 
 PROBLEM_JSON = "application/problem+json"
 PROBLEM_BASE = "urn:hybrid-agent:problem:"
@@ -65,8 +68,9 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
 def document_problems(schema: dict[str, Any], *, protected: Callable[[str], bool]) -> None:
     """Declare on every operation of an OpenAPI ``schema`` the problems it can answer with.
 
-    Routes declare what only they give (409, 429, 503) with :func:`problem_responses`; what
-    follows from an operation's shape is added here: 500 and 403 (a non-loopback ``Host``
+    Routes declare what only they give (409, 429) with :func:`problem_responses`; what
+    follows from an operation's shape is added here: 500, 503 (the store or another part the
+    service depends on is unavailable, with ``Retry-After``) and 403 (a non-loopback ``Host``
     without API keys) everywhere, 401 where ``protected(path)``, 404 under a path parameter,
     422 wherever there is a parameter or a body, 413 wherever there is a body. FastAPI's own
     422 entry (``HTTPValidationError``, plain JSON) is replaced: it is not what is sent. Every
@@ -77,7 +81,7 @@ def document_problems(schema: dict[str, Any], *, protected: Callable[[str], bool
         for operation in operations.values():
             if not isinstance(operation, dict) or "responses" not in operation:
                 continue
-            statuses = {403, 500}
+            statuses = {403, 500, 503}
             if protected(path):
                 statuses.add(401)
             if "{" in path:
@@ -238,6 +242,24 @@ async def _on_validation(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+def store_unavailable_response(instance: str, error: BaseException) -> JSONResponse:
+    """503 for an outage of the store: the client may retry after ``RETRY_AFTER_S``."""
+    log.warning("store unavailable on %s: %s", instance, describe(error))
+    return problem_json(
+        instance,
+        503,
+        "the database is unavailable; retry later",
+        kind="store-unavailable",
+        headers={"Retry-After": str(RETRY_AFTER_S)},
+    )
+
+
+async def _on_store_error(request: Request, exc: Exception) -> JSONResponse:
+    if unavailable(exc):
+        return store_unavailable_response(request.url.path, exc)
+    return await _on_unexpected(request, exc)
+
+
 async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     return problem_response(
@@ -248,4 +270,6 @@ async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
 def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, _on_problem)
     app.add_exception_handler(RequestValidationError, _on_validation)
+    app.add_exception_handler(SQLAlchemyError, _on_store_error)
+    app.add_exception_handler(StoreUnavailable, _on_store_error)
     app.add_exception_handler(Exception, _on_unexpected)

@@ -198,6 +198,13 @@ class Settings(BaseSettings):
             "this instance runs, is lost: requeued to resume from its checkpoint."
         ),
     )
+    store_retry_s: float = Field(
+        120.0,
+        ge=0,
+        le=86_400,
+        description="How long an episode's or job's writes are retried while the database is "
+        "unavailable; then the work is failed with the reason, once the database is back.",
+    )
     instance_lease_s: float = Field(
         30.0,
         ge=1,

@@ -83,6 +83,7 @@ class PostgresCluster:
     root: Path = field(init=False)
     _as: dict[str, Any] = field(default_factory=dict)  # subprocess's user/group, as root
     _counter: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
+    _options: str = ""  # the server's command-line settings, for restarts
 
     def start(self) -> PostgresCluster:
         # A short path: a Unix socket's path is limited to about 100 bytes.
@@ -108,9 +109,19 @@ class PostgresCluster:
                 "-c max_connections=300",
             ]
         )
-        log = self.root / "server.log"
-        self._run("pg_ctl", "-D", data, "-l", log, "-w", "-t", "120", "-o", options, "start")
+        self._options = options
+        self.resume()
         return self
+
+    def pause(self) -> None:
+        """Stop the server as an operator would (fast shutdown: open sessions are ended and
+        new connections refused), keeping its data for :meth:`resume`."""
+        self._run("pg_ctl", "-D", self.root / "data", "-m", "fast", "-w", "-t", "120", "stop")
+
+    def resume(self) -> None:
+        """(Re)start the server on its data directory."""
+        data, log = self.root / "data", self.root / "server.log"
+        self._run("pg_ctl", "-D", data, "-l", log, "-w", "-t", "120", "-o", self._options, "start")
 
     def _run(self, tool: str, *args: object) -> None:
         command = [str(self.bin_dir / tool), *(str(a) for a in args)]

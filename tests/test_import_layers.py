@@ -81,6 +81,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "hybrid_agent.store.artifacts",
         "hybrid_agent.store.db",
         "hybrid_agent.store.episodes",
+        "hybrid_agent.store.errors",
         "hybrid_agent.store.instances",
         "hybrid_agent.store.jobs",
         "hybrid_agent.store.migrations",

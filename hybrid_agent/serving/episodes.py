@@ -9,6 +9,12 @@ An episode is CPU-bound Python plus torch (which releases the GIL), so a couple 
 keep the HTTP side responsive. Stopping the runner makes running episodes end at their next
 step (stored as failed, "service stopped") and fails the queued ones, so nothing is left
 ``queued`` or ``running`` by a clean shutdown.
+
+A database outage strands nothing either: each write of an episode's lifecycle is retried
+while the store is unavailable (``settings.store_retry_s``; queued episodes wait meanwhile and
+run when it is back), and an episode whose write could not land in that time is failed with the
+reason as soon as the store answers again. :meth:`EpisodeRunner.sweep` (the service calls it
+with every lease renewal) fails this instance's own episodes that no worker holds any more.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from hybrid_agent.envs import make_env
 from hybrid_agent.serving.agents import close_agent, served_agent, served_cadence
 from hybrid_agent.serving.executors import ExecutorCache, ResolvedModel
 from hybrid_agent.store import EpisodeRepository, EpisodeRow, Store, VideoFile
+from hybrid_agent.store.errors import MAX_WAIT_S, StoreUnavailable, retrying
 from hybrid_agent.video import encode_gif, frame_ms
 
 log = logging.getLogger(__name__)
@@ -145,7 +152,10 @@ class EpisodeRunner:
             left = sorted(self._unfinished)
             self._unfinished.clear()
         for episode_id in left:
-            self.repo.fail(episode_id, "service stopped before the episode ran")
+            try:
+                self.repo.fail(episode_id, "service stopped before the episode ran")
+            except Exception as e:  # the store is down: the next start's recovery fails it
+                log.warning("episode %s left unfinished at shutdown: %s", episode_id, e)
 
     def _run(self, episode_id: str, request: EpisodeRequest, seed: int) -> None:
         status = "failed"
@@ -160,25 +170,60 @@ class EpisodeRunner:
             self._finished("cancelled")
             return
         try:
-            self.repo.mark_running(episode_id)
+            self._write(episode_id, "start", lambda: self.repo.mark_running(episode_id))
             self._play(episode_id, request, seed)
             status = "succeeded"
         except Exception as e:
             if episode_id in self._cancelled and not self._stopping.is_set():
                 status = "cancelled"
-                self.repo.cancel(episode_id)
+                self._settle(episode_id, "cancel", lambda: self.repo.cancel(episode_id))
             else:
-                if not self._stopping.is_set():
+                if not self._stopping.is_set() and not isinstance(e, StoreUnavailable):
                     log.exception("episode %s failed", episode_id)
                 # The message is stored and served: it may quote what an endpoint was sent.
                 error = redact(f"{type(e).__name__}: {e}", self.settings.secrets())
-                self.repo.fail(episode_id, error)
+                self._settle(episode_id, "fail", lambda: self.repo.fail(episode_id, error))
         finally:
             with self._lock:
                 self._unfinished.discard(episode_id)
                 self._started.discard(episode_id)
                 self._cancelled.discard(episode_id)
             self._finished(status)
+
+    def _write(self, episode_id: str, what: str, write: Callable[[], Any]) -> Any:
+        """One write of the episode's lifecycle, retried through a store outage."""
+        return retrying(
+            write,
+            what=f"episode {episode_id}: {what}",
+            for_s=self.settings.store_retry_s,
+            stop=self._stopping,
+        )
+
+    def _settle(self, episode_id: str, what: str, write: Callable[[], Any]) -> None:
+        """The episode's last write: retried until it lands (or the service stops: then the
+        next start's recovery fails it), so that no outage leaves it queued or running."""
+        while True:
+            try:
+                self._write(episode_id, what, write)
+                return
+            except StoreUnavailable:
+                if self._stopping.wait(MAX_WAIT_S):
+                    return
+            except Exception:
+                log.exception("episode %s: the %s write failed", episode_id, what)
+                return
+
+    def sweep(self) -> list[str]:
+        """Fail this instance's own unfinished episodes that no worker holds (older than the
+        instance lease, so an episode being accepted right now is never one of them)."""
+        with self._lock:
+            held = set(self._unfinished)
+        stale = self.repo.fail_unheld(
+            owner=self.owner, held=held, older_than_s=self.settings.instance_lease_s
+        )
+        if stale:
+            log.warning("failed %d stranded episode(s) of this instance: %s", len(stale), stale)
+        return stale
 
     def _finished(self, status: str) -> None:
         if self.on_finished is not None:
@@ -188,7 +233,11 @@ class EpisodeRunner:
         return self._stopping.is_set() or episode_id in self._cancelled
 
     def _play(self, episode_id: str, request: EpisodeRequest, seed: int) -> None:
-        resolved = self.executors.resolve(request.env_id, request.model)
+        resolved = self._write(
+            episode_id,
+            "resolve its model",
+            lambda: self.executors.resolve(request.env_id, request.model),
+        )
         agent = served_agent(
             resolved,
             request.planner,
@@ -224,4 +273,6 @@ class EpisodeRunner:
         if record.frames:
             delay = frame_ms(request.env_id, record.length, len(record.frames))
             video = VideoFile(VIDEO_NAME, encode_gif(record.frames, delay_ms=delay))
-        self.repo.complete(episode_id, record, video=video)
+        self._write(
+            episode_id, "complete", lambda: self.repo.complete(episode_id, record, video=video)
+        )

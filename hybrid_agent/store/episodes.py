@@ -14,6 +14,7 @@ import os
 import socket
 import uuid
 from dataclasses import asdict, dataclass
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -206,6 +207,30 @@ class EpisodeRepository:
                 r.error = "interrupted: the service stopped before the episode finished"
                 r.finished_at = utcnow()
         return len(gone)
+
+    def fail_unheld(self, *, owner: str, held: set[str], older_than_s: float) -> list[str]:
+        """Fail ``owner``'s own ``queued``/``running`` episodes that no worker of it holds
+        (``held``) and that were created over ``older_than_s`` ago; returns their ids.
+
+        What it finds are episodes whose worker ended without a last write landing (its
+        thread died, or the store was down when it finished): work of a live instance that
+        no one runs any more, which the recovery of other instances' work never touches.
+        """
+        cutoff = utcnow() - timedelta(seconds=older_than_s)
+        with self.store.begin() as s:
+            rows = s.scalars(
+                select(EpisodeRow).where(
+                    EpisodeRow.owner == owner,
+                    EpisodeRow.status.in_(("queued", "running")),
+                    EpisodeRow.created_at < cutoff,
+                )
+            ).all()
+            stale = [r for r in rows if r.id not in held]
+            for r in stale:
+                r.status = "failed"
+                r.error = "stranded: no worker of this instance was running it any more"
+                r.finished_at = utcnow()
+        return [r.id for r in stale]
 
     def recover(
         self, *, owner: str = OWNER, lease_s: float | None = None, orphan_age_s: float = 3600.0

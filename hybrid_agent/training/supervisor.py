@@ -26,6 +26,7 @@ from typing import Protocol
 
 from hybrid_agent.config import Settings, redact
 from hybrid_agent.store import JobRow, Store
+from hybrid_agent.store.errors import describe, unavailable
 from hybrid_agent.store.jobs import JobRepository
 from hybrid_agent.training.worker import settings_to_json
 
@@ -126,8 +127,11 @@ class JobSupervisor:
         while not self._stop.is_set():
             try:
                 self.tick()
-            except Exception:  # the loop must survive a passing DB error
-                log.exception("job supervisor tick failed")
+            except Exception as e:  # the loop must survive a passing DB error
+                if unavailable(e):  # one line per tick while the database is away
+                    log.warning("job supervisor: store unavailable (%s)", describe(e))
+                else:
+                    log.exception("job supervisor tick failed")
             self._wake.wait(self.options.poll_s)
             self._wake.clear()
 
