@@ -198,6 +198,12 @@ class Settings(BaseSettings):
             "this instance runs, is lost: requeued to resume from its checkpoint."
         ),
     )
+    min_free_bytes: int = Field(
+        100 * 1024 * 1024,
+        ge=0,
+        description="`/readyz` answers 503 (`low-disk`) when the data directory's file system "
+        "has less free space than this, before episode and job writes start failing.",
+    )
     store_retry_s: float = Field(
         120.0,
         ge=0,

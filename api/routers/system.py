@@ -9,6 +9,7 @@ from sqlalchemy import text
 from api.deps import MetricsDep
 from api.errors import ProblemError
 from api.schemas import Health
+from hybrid_agent.store.artifacts import free_bytes
 
 router = APIRouter(tags=["system"])
 
@@ -24,11 +25,14 @@ async def livez() -> Health:
     name="readyz",
     response_model=Health,
     response_model_exclude_none=True,
-    responses={503: {"description": "Not ready (startup unfinished or database unreachable)."}},
+    responses={
+        503: {"description": "Not ready: startup unfinished, database unreachable or low disk."}
+    },
 )
 def readyz(request: Request) -> Health:
-    """Startup finished and the database answers; ``skipped_models`` lists the models that
-    are not served (the others are)."""
+    """Startup finished, the database answers and the data directory has at least
+    ``min_free_bytes`` free; ``skipped_models`` lists the models that are not served (the
+    others are)."""
     store = getattr(request.app.state, "store", None)
     if store is None or not getattr(request.app.state, "ready", False):
         raise ProblemError(503, "the service is starting up", kind="not-ready")
@@ -39,6 +43,15 @@ def readyz(request: Request) -> Health:
         raise ProblemError(
             503, f"database unreachable: {type(e).__name__}", kind="not-ready"
         ) from None
+    settings = request.app.state.settings
+    free = free_bytes(settings.data_dir)
+    if free < settings.min_free_bytes:
+        raise ProblemError(
+            503,
+            f"low disk: {free:,} bytes free under the data directory, less than "
+            f"min_free_bytes ({settings.min_free_bytes:,})",
+            kind="low-disk",
+        )
     skipped = list(getattr(request.app.state, "models_skipped", []))
     executors = getattr(request.app.state, "executors", None)
     if executors is not None:

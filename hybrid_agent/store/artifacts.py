@@ -9,6 +9,7 @@ that references it is committed afterwards, and directories without such a row a
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import tempfile
@@ -22,6 +23,26 @@ import numpy as np
 from hybrid_agent.store.rows import is_id
 
 STAGING_PREFIX = ".staging-"
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+class DiskFullError(OSError):
+    """A write failed for lack of space; says which file and how much space was left."""
+
+    def __init__(self, what: str, free: int, root: Path) -> None:
+        message = f"no space left on device writing {what} ({free:,} bytes free under {root})"
+        super().__init__(errno.ENOSPC, message)
+        self.free = free
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+def free_bytes(path: Path) -> int:
+    """Free bytes on the file system of ``path`` (or of its nearest existing parent)."""
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return shutil.disk_usage(path).free
 
 
 def _check_id(item_id: str) -> str:
@@ -79,6 +100,19 @@ class Artifacts:
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
+
+    @contextmanager
+    def writing(self, path: Path) -> Iterator[None]:
+        """Around one file's write: a full disk becomes :class:`DiskFullError` naming the
+        file (relative to the root, without the staging prefix) and the space left."""
+        try:
+            yield
+        except OSError as e:
+            if e.errno not in NO_SPACE or isinstance(e, DiskFullError):
+                raise
+            item = path.parent.name.removeprefix(STAGING_PREFIX).split("-", 1)[0]
+            what = f"{path.parent.parent.name}/{item}/{path.name}"
+            raise DiskFullError(what, free_bytes(self.root), self.root) from e
 
     def remove(self, kind: str, item_id: str) -> None:
         shutil.rmtree(self.dir_for(kind, item_id), ignore_errors=True)

@@ -147,10 +147,14 @@ class EpisodeRepository:
         """Store ``record`` (files, then one transaction); the row becomes ``succeeded``."""
         artifacts = self.store.artifacts
         with artifacts.staged(KIND, episode_id) as staging:
-            write_npz(staging / STEPS_FILE, record.steps)
-            write_npz(staging / FEATURES_FILE, record.features)
+            with artifacts.writing(staging / STEPS_FILE):
+                write_npz(staging / STEPS_FILE, record.steps)
+            with artifacts.writing(staging / FEATURES_FILE):
+                write_npz(staging / FEATURES_FILE, record.features)
             if video is not None:
-                (staging / Path(video.name).name).write_bytes(video.data)
+                path = staging / Path(video.name).name
+                with artifacts.writing(path):
+                    path.write_bytes(video.data)
         try:
             with self.store.begin() as s:
                 row = s.get_one(EpisodeRow, episode_id)
