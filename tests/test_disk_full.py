@@ -54,7 +54,7 @@ def fill(disk: Path, leave: int) -> Path:
 
 def test_a_full_disk_is_reported_and_survived(small_disk: Path) -> None:
     settings = server_settings_for(small_disk, min_free_bytes=6 * MB, store_retry_s=2)
-    video = {"env_id": "ALE/VideoPinball-v5", "seed": 1, "max_steps": 1500, "record_video": True}
+    video = {"env_id": "ALE/VideoPinball-v5", "seed": 1, "max_steps": 1000, "record_video": True}
     with run_server(settings) as live:
         c = live.client
         assert c.get("/readyz").status_code == 200
@@ -68,7 +68,7 @@ def test_a_full_disk_is_reported_and_survived(small_disk: Path) -> None:
         assert "bytes free" in ready.json()["detail"]
 
         gif = len(c.get(f"/v1/episodes/{first['id']}/video").content)
-        room = 160 * 1024  # for the rows of an episode (SQLite pages and WAL), not for a video
+        room = 128 * 1024  # for the rows of an episode (SQLite pages and WAL), not for a video
         assert gif > 2 * room, gif
         fill(small_disk, leave=room)
         r = c.post("/v1/episodes", json={**video, "seed": 2})

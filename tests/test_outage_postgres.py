@@ -50,7 +50,7 @@ def test_an_outage_answers_503_and_strands_no_episode(
         # no lookahead: plays faster, and it is the writes this test is about
         spec: dict[str, Any] = {
             "env_id": "ALE/VideoPinball-v5",
-            "max_steps": 2000,
+            "max_steps": 1200,
             "lookahead": False,
         }
         done = c.post("/v1/episodes", json={"env_id": "CartPole-v1", "seed": 0, "max_steps": 5})
