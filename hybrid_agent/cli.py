@@ -15,6 +15,8 @@ import importlib
 import sys
 from collections.abc import Mapping, Sequence
 
+from hybrid_agent import __version__
+
 COMMANDS = {
     "train": "hybrid_agent.training.train_command",
     "play": "hybrid_agent.training.play_command",
@@ -25,7 +27,12 @@ COMMANDS = {
 
 def _parser(commands: Mapping[str, str]) -> argparse.ArgumentParser:
     names = "|".join(commands)
-    parser = argparse.ArgumentParser(prog="hybrid-agent", description=f"hybrid-agent {names}")
+    # `python -m hybrid_agent` runs the library's commands only: point at the console script.
+    epilog = None if "serve" in commands else "The HTTP service is `hybrid-agent serve`."
+    parser = argparse.ArgumentParser(
+        prog="hybrid-agent", description=f"hybrid-agent {names}", epilog=epilog
+    )
+    parser.add_argument("--version", action="version", version=f"hybrid-agent {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, module_name in commands.items():
         module = importlib.import_module(module_name)

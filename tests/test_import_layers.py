@@ -49,6 +49,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "hybrid_agent.envs.life_loss",
         "hybrid_agent.envs.lookahead",
         "hybrid_agent.envs.overrides",
+        "hybrid_agent.envs.registration",
         "hybrid_agent.envs.shaping",
         "hybrid_agent.executor",
         "hybrid_agent.executor.batching",
@@ -126,6 +127,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "hybrid_agent.serving.sessions",
     ),
     "entry": (
+        "hybrid_agent.__main__",
         "hybrid_agent.cli",
         "hybrid_agent.planner.check_command",
         "hybrid_agent.analysis.analyze_command",

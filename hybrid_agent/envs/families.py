@@ -96,6 +96,8 @@ def action_names(env: gym.Env[Any, Any]) -> list[str]:
     if meanings is not None:
         return list(meanings())
     env_id = base.spec.id if base.spec is not None else None
+    if env_id is not None:  # gymnasium.make("hybrid_agent/CartPole-v1") renames the spec
+        env_id = env_id.removeprefix("hybrid_agent/")
     if env_id in CLASSIC_CONTROL:
         return list(CLASSIC_CONTROL[env_id].action_names)
     raise ValueError(

@@ -11,13 +11,16 @@ import difflib
 import json
 import os
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
+from types import MappingProxyType
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from hybrid_agent.contracts import EnvFamily, RewardSpec, RewardTerm
+from hybrid_agent.contracts import EnvFamily, RewardSpec
 
 NetworkKind = Literal["mlp", "nature_cnn"]
 
@@ -204,109 +207,127 @@ class DQNConfig(BaseModel):
 
 # --------------------------------------------------------------------------- presets
 
-# RL-Zoo's CartPole recipe (target synced every round, 128 gradient steps per 256 env steps)
-# with a 64x64 MLP and 3-step returns: in our sweeps every seed of 0-9 reached the greedy
-# 20-episode eval mean >= 475 by 24k steps (median 16k); the smaller net makes each update
-# about 2.5x cheaper than RL-Zoo's 256x256 at no cost in steps.
-_CARTPOLE = DQNConfig(
-    network="mlp",
-    hidden_sizes=[64, 64],
-    n_step=3,
-    optimizer="adam",
-    learning_rate=2.3e-3,
-    batch_size=64,
-    buffer_size=100_000,
-    learning_starts=1000,
-    gamma=0.99,
-    target_update_interval=10,
-    train_freq=256,
-    gradient_steps=128,
-    exploration_initial_eps=1.0,
-    exploration_final_eps=0.04,
-    exploration_steps=8000,
-    max_grad_norm=10.0,
-    eval_every=2000,
-    eval_episodes=20,
-    eval_epsilon=0.0,
-    log_every=1000,
-    torch_threads=1,  # a 64-wide MLP gains nothing from more threads; spinning ones hurt
-)
+# The values live in presets.toml (package data), one table per preset plus an env-id table;
+# see the file's header for the layout and each preset's comment for why it is what it is.
+PRESETS_FILE = "presets.toml"
+EnvOverrideValue = bool | int | float | str
+_PRESET_KEYS = {"env_id", "env_overrides", "config"}
 
-# The project's seed study: dueling Nature CNN, RMSprop 2.5e-4, eps 1 -> 0.1 over 50k, learning
-# from 10k, hard target sync every 1k, smooth L1, clipping, life-loss -100 (as a RewardSpec), no
-# reward clipping. Kept as `videopinball_seed`: it scores 0 at 250k steps (benchmarks/RESULTS.md).
-_VIDEOPINBALL_SEED = DQNConfig(
-    network="nature_cnn",
-    hidden_sizes=[512],
-    dueling=True,
-    buffer_size=100_000,
-    batch_size=32,
-    optimizer="rmsprop",
-    learning_rate=2.5e-4,
-    gamma=0.99,
-    exploration_initial_eps=1.0,
-    exploration_final_eps=0.1,
-    exploration_steps=50_000,
-    learning_starts=10_000,
-    train_freq=4,
-    gradient_steps=1,
-    target_update_interval=1000,
-    loss="huber",
-    max_grad_norm=10.0,
-    eval_every=50_000,
-    eval_episodes=10,
-    eval_epsilon=0.05,
-    checkpoint_every=50_000,
-    log_every=1000,
-    bf16="auto",
-    channels_last=True,
-    reward_spec=RewardSpec(
-        terms=[RewardTerm(signal="life_lost", weight=-100.0)],
-        rationale="Seed study: a lost ball costs 100 points of training signal.",
-    ),
-)
 
-# The shipped Video Pinball executor's recipe (benchmarks/RESULTS.md, issue 9): the seed network
-# and replay; Adam 1e-4 (eps 1.5e-4); 3-step returns; value rescaling for the unclipped score;
-# a lost ball ends the bootstrapped return instead of the -100 penalty, which made a tilted
-# table that seldom drains look good; eps 1 -> 0.01 over 100k; target sync every 2k. It trains
-# without the nudge actions (`PRESET_ENV_OVERRIDES`): held, they tilt the table.
-_VIDEOPINBALL = _VIDEOPINBALL_SEED.model_copy(
-    update={
-        "optimizer": "adam",
-        "learning_rate": 1e-4,
-        "optimizer_eps": 1.5e-4,
-        "n_step": 3,
-        "value_rescale": True,
-        "terminal_on_life_loss": True,
-        "exploration_final_eps": 0.01,
-        "exploration_steps": 100_000,
-        "target_update_interval": 2000,
-        "eval_episodes": 5,
-        "checkpoint_every": 25_000,
-        "reward_spec": None,
-    }
-)
+@dataclass(frozen=True)
+class Preset:
+    """One entry of the presets file: a config, the env it was tuned on, its env overrides."""
 
-PRESETS: dict[str, DQNConfig] = {
-    "cartpole": _CARTPOLE,
-    "videopinball": _VIDEOPINBALL,
-    "videopinball_seed": _VIDEOPINBALL_SEED,
-}
-PRESET_ENVS: dict[str, str] = {
-    "cartpole": "CartPole-v1",
-    "videopinball": "ALE/VideoPinball-v5",
-    "videopinball_seed": "ALE/VideoPinball-v5",
-}
-# Env overrides a preset is meant to be trained with (they change the action space).
-PRESET_ENV_OVERRIDES: dict[str, dict[str, bool | int | float | str]] = {
-    "videopinball": {"nudge": 0}
+    name: str
+    config: DQNConfig
+    env_id: str
+    env_overrides: Mapping[str, EnvOverrideValue]
+
+
+@dataclass(frozen=True)
+class PresetFile:
+    """The parsed presets file: presets by name, and the preset each env id trains with."""
+
+    presets: Mapping[str, Preset]
+    env: Mapping[str, str]
+
+
+def load_presets(path: str | os.PathLike[str] | None = None) -> PresetFile:
+    """Parse and validate a presets file (default: the shipped ``presets.toml``).
+
+    Raises `ConfigError` naming the file, the preset and the field of the first problem.
+    """
+    if path is None:
+        source = f"hybrid_agent/executor/{PRESETS_FILE}"
+        # importlib.resources, not __file__: package data read the same from a wheel or a zip.
+        shipped = resources.files("hybrid_agent.executor").joinpath(PRESETS_FILE)
+        return parse_presets(shipped.read_text(encoding="utf-8"), source=source)
+    try:
+        content = Path(path).read_text(encoding="utf-8")
+    except OSError as error:
+        raise ConfigError(f"presets file {path}: {error.strerror}") from None
+    return parse_presets(content, source=str(path))
+
+
+def parse_presets(text: str, *, source: str = PRESETS_FILE) -> PresetFile:
+    """A `PresetFile` from TOML text; ``source`` names it in error messages."""
+
+    def fail(message: str) -> ConfigError:
+        return ConfigError(f"presets file {source}: {message}")
+
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise fail(f"not valid TOML: {error}") from None
+    unknown = sorted(set(data) - {"env", "presets"})
+    if unknown:
+        raise fail(f"unknown top-level key(s) {unknown}; expected [env] and [presets.NAME]")
+    tables = data.get("presets", {})
+    if not isinstance(tables, dict) or not tables:
+        raise fail("[presets.NAME]: no presets defined")
+    presets = {name: _parse_preset(name, table, fail) for name, table in tables.items()}
+    env = data.get("env", {})
+    if not isinstance(env, dict):
+        raise fail("[env] must be a table of env id = preset name")
+    for env_id, name in env.items():
+        if name not in presets:
+            raise fail(f"env {env_id!r}: unknown preset {name!r}; presets: {sorted(presets)}")
+    return PresetFile(presets=MappingProxyType(presets), env=MappingProxyType(dict(env)))
+
+
+def _parse_preset(name: str, table: Any, fail: Callable[[str], ConfigError]) -> Preset:
+    where = f"preset {name!r}"
+    if not isinstance(table, dict):
+        raise fail(f"{where}: must be a table [presets.{name}]")
+    unknown = sorted(set(table) - _PRESET_KEYS)
+    if unknown:
+        raise fail(f"{where}: unknown key(s) {unknown}; allowed: {sorted(_PRESET_KEYS)}")
+    env_id = table.get("env_id")
+    if not isinstance(env_id, str) or not env_id:
+        raise fail(f"{where}: env_id: the env id it was tuned on is required (a string)")
+    overrides = table.get("env_overrides", {})
+    if not isinstance(overrides, dict) or not all(
+        isinstance(v, bool | int | float | str) for v in overrides.values()
+    ):
+        raise fail(f"{where}: env_overrides: must be a table of names = numbers or strings")
+    values = table.get("config")
+    if not isinstance(values, dict):
+        raise fail(f"{where}: config: a [presets.{name}.config] table of DQNConfig fields")
+    try:
+        config = DQNConfig.model_validate(values)
+    except ValidationError as error:
+        # _readable names each field: "preset 'x': invalid DQN config: learning_rate: ..."
+        raise fail(f"{where}: {_readable(error)}") from None
+    return Preset(name, config, env_id, MappingProxyType(dict(overrides)))
+
+
+SHIPPED_PRESETS = load_presets()  # at import: a bad shipped file fails loudly and early
+# The views callers have used since the presets were Python constants.
+PRESETS: dict[str, DQNConfig] = {n: p.config for n, p in SHIPPED_PRESETS.presets.items()}
+PRESET_ENVS: dict[str, str] = {n: p.env_id for n, p in SHIPPED_PRESETS.presets.items()}
+# Env overrides a preset is meant to be trained with on its env (they change the action space).
+PRESET_ENV_OVERRIDES: dict[str, dict[str, EnvOverrideValue]] = {
+    n: dict(p.env_overrides) for n, p in SHIPPED_PRESETS.presets.items() if p.env_overrides
 }
 
 
 def preset_for(family: EnvFamily) -> Literal["cartpole", "videopinball"]:
     """The preset an env family trains with when none is named: its own env's recipe."""
     return "videopinball" if family == "atari" else "cartpole"
+
+
+def preset_for_env(env_id: str) -> str:
+    """The preset the presets file's ``[env]`` table gives ``env_id``, e.g. ``videopinball``.
+
+    Raises `ConfigError` for an env id the table lacks, listing the ones it has.
+    """
+    try:
+        return SHIPPED_PRESETS.env[env_id]
+    except KeyError:
+        raise ConfigError(
+            f"preset: no preset for env {env_id!r} in {PRESETS_FILE}; it has presets for "
+            f"{sorted(SHIPPED_PRESETS.env)}; name one of {sorted(PRESETS)} instead"
+        ) from None
 
 
 def get_preset(name: str) -> DQNConfig:

@@ -1,6 +1,7 @@
 """``hybrid-agent train``: train a DQN executor from a preset, a config file and flags.
 
     hybrid-agent train --preset cartpole --total-steps 50000 --run-dir runs/cartpole
+    hybrid-agent train --env ALE/VideoPinball-v5       # the presets file's entry for that env
     hybrid-agent train --preset videopinball --set learning_rate=1e-4 --set bf16=false
     hybrid-agent train --resume runs/cartpole          # continue from the newest checkpoint
 
@@ -16,9 +17,12 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hybrid_agent.training import job_command
+
+if TYPE_CHECKING:
+    from hybrid_agent.executor.config import DQNConfig
 
 HELP = "Train a DQN executor (presets: cartpole, videopinball)."
 RUN_FILE = "run.json"
@@ -39,7 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override one config field (JSON value), e.g. --set learning_rate=1e-4",
     )
-    parser.add_argument("--env", help="env id (default: the preset's)")
+    parser.add_argument(
+        "--env",
+        help="env id (default: the preset's); without --preset, the presets file's entry for it",
+    )
     parser.add_argument("--total-steps", type=int, help="env steps to train in total")
     parser.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
     parser.add_argument(
@@ -92,27 +99,11 @@ def run(args: argparse.Namespace) -> int:
 def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
     from hybrid_agent.contracts import DEFAULT_TOTAL_STEPS
     from hybrid_agent.envs import env_family
-    from hybrid_agent.executor import DQN, PRESET_ENVS, load_config, parse_assignments
-    from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES, preset_for, read_config_file
+    from hybrid_agent.executor import DQN
 
-    # Layers, later wins: preset (--preset, else the file's "preset", else by env family),
-    # then the file's fields, then each --set.
-    file_values = read_config_file(args.config) if args.config is not None else {}
-    file_preset = file_values.pop("preset", None)
-    env_id = args.env or PRESET_ENVS.get(args.preset or file_preset or "")
-    if env_id is None:
-        raise ValueError("--env: give an env id or a --preset")
+    config, env_id, preset, env_overrides = resolve(args)
     family = env_family(env_id)
-    preset = args.preset or file_preset or preset_for(family)
-    values: dict[str, Any] = {"preset": preset, **file_values}
-    config = load_config(values, **parse_assignments(args.assignments))
-    if config.train_lookahead:  # a plain run has no planner: it would never look ahead
-        raise ValueError("train_lookahead needs a planner's strategies: add --strategy rules")
     total = args.total_steps or DEFAULT_TOTAL_STEPS[family]
-    # The preset's env overrides (e.g. Video Pinball without nudges) when training its own env.
-    env_overrides = (
-        dict(PRESET_ENV_OVERRIDES.get(preset, {})) if env_id == PRESET_ENVS.get(preset) else {}
-    )
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = args.run_dir or Path("runs") / f"{env_id.replace('/', '-')}-{stamp}"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -120,6 +111,7 @@ def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
         json.dumps(
             {
                 "env_id": env_id,
+                "preset": preset,
                 "seed": args.seed,
                 "total_steps": total,
                 "env_overrides": env_overrides,
@@ -137,6 +129,42 @@ def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
         run_dir=run_dir,
     )
     return dqn, total, run_dir
+
+
+def resolve(args: argparse.Namespace) -> tuple[DQNConfig, str, str, dict[str, Any]]:
+    """What a fresh run trains: ``(DQNConfig, env id, preset name, env overrides)``.
+
+    Layers, later wins: the preset (--preset, else the config file's "preset", else the
+    presets file's entry for --env, else the env family's), then the file's fields, then
+    each --set.
+    """
+    from hybrid_agent.envs import env_family
+    from hybrid_agent.executor import PRESET_ENVS, load_config, parse_assignments
+    from hybrid_agent.executor.config import (
+        PRESET_ENV_OVERRIDES,
+        SHIPPED_PRESETS,
+        preset_for,
+        read_config_file,
+    )
+
+    file_values = read_config_file(args.config) if args.config is not None else {}
+    file_preset = file_values.pop("preset", None)
+    env_id = args.env or PRESET_ENVS.get(args.preset or file_preset or "")
+    if env_id is None:
+        raise ValueError("--env: give an env id or a --preset")
+    family = env_family(env_id)  # rejects an unsupported id before any preset is looked up
+    # An env the presets file has no entry for trains with its family's preset, as before.
+    by_env = SHIPPED_PRESETS.env.get(env_id) or preset_for(family)
+    preset = args.preset or file_preset or by_env
+    values: dict[str, Any] = {"preset": preset, **file_values}
+    config = load_config(values, **parse_assignments(args.assignments))
+    if config.train_lookahead:  # a plain run has no planner: it would never look ahead
+        raise ValueError("train_lookahead needs a planner's strategies: add --strategy rules")
+    # The preset's env overrides (e.g. Video Pinball without nudges) when training its own env.
+    env_overrides = (
+        dict(PRESET_ENV_OVERRIDES.get(preset, {})) if env_id == PRESET_ENVS.get(preset) else {}
+    )
+    return config, env_id, str(preset), env_overrides
 
 
 def _resumed(args: argparse.Namespace) -> tuple[Any, int, Path]:
