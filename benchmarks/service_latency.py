@@ -42,7 +42,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import httpx
 import numpy as np
@@ -67,8 +67,14 @@ def free_port() -> int:
 
 
 def start_server(
-    data_dir: Path, port: int, extra_env: dict[str, str] | None = None
+    data_dir: Path,
+    port: int,
+    extra_env: dict[str, str] | None = None,
+    *,
+    stderr: IO[bytes] | None = None,
 ) -> subprocess.Popen[bytes]:
+    """``hybrid-agent serve`` on ``port`` in its own process, once ``/readyz`` answers 200
+    (torch on one thread, log level warning; ``stderr`` where its log goes)."""
     env = {
         **os.environ,
         "HYBRID_AGENT_TORCH_THREADS": "1",
@@ -76,7 +82,9 @@ def start_server(
         **(extra_env or {}),
     }
     command = [sys.executable, "-m", "api.cli", "serve", "--port", str(port)]
-    proc = subprocess.Popen([*command, "--log-level", "warning"], cwd=REPO_ROOT, env=env)
+    proc = subprocess.Popen(
+        [*command, "--log-level", "warning"], cwd=REPO_ROOT, env=env, stderr=stderr
+    )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if proc.poll() is not None:

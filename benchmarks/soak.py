@@ -42,7 +42,6 @@ import re
 import signal
 import sqlite3
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -54,8 +53,8 @@ from typing import Any
 import httpx
 import numpy as np
 
-from benchmarks.common import REPO_ROOT, describe, emit_json, log, machine_info, print_table
-from benchmarks.service_latency import free_port
+from benchmarks.common import describe, emit_json, log, machine_info, print_table
+from benchmarks.service_latency import free_port, start_server
 
 CARTPOLE, PINBALL = "CartPole-v1", "ALE/VideoPinball-v5"
 DELIBERATE = {429, 503}  # back-pressure (queue full) and not-ready: the service saying "later"
@@ -335,24 +334,12 @@ def trend(samples: list[dict[str, Any]], duration: float) -> dict[str, dict[str,
 
 
 def start_service(data_dir: Path, port: int, log_file: Path) -> subprocess.Popen[bytes]:
-    env = {**os.environ, "HYBRID_AGENT_TORCH_THREADS": "1", "HYBRID_AGENT_DATA_DIR": str(data_dir)}
-    command = [sys.executable, "-m", "api.cli", "serve", "--port", str(port)]
+    """The service, its log (stderr) in ``log_file``."""
     with log_file.open("wb") as stderr:
-        proc = subprocess.Popen(
-            [*command, "--log-level", "warning"], cwd=REPO_ROOT, env=env, stderr=stderr
-        )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"the service exited with {proc.returncode}: see {log_file}")
         try:
-            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("the service did not become ready within 120 s")
+            return start_server(data_dir, port, stderr=stderr)
+        except RuntimeError as e:
+            raise RuntimeError(f"{e}: see {log_file}") from None
 
 
 def cmdline(pid: int) -> str:

@@ -13,7 +13,7 @@ import ray
 from db_backends import Databases
 from waiting import wait_for
 
-from hybrid_agent.config import get_settings
+from hybrid_agent.config import Settings, get_settings
 from hybrid_agent.store import ModelRegistry, open_store
 from hybrid_agent.store.jobs import JobRepository
 from hybrid_agent.training.ray_backend import RayBackend
@@ -28,16 +28,20 @@ def local_ray() -> Iterator[None]:
     ray.shutdown()
 
 
-def test_ray_backend_runs_a_job_end_to_end(
-    local_ray: None, tmp_path: Path, database: Databases
-) -> None:
+def ray_settings(tmp_path: Path, database: Databases) -> Settings:
     data_dir = tmp_path / "data"
-    settings = get_settings(
+    return get_settings(
         data_dir=data_dir,
         database_url=database.url_for(data_dir),
         job_backend="ray",
         torch_threads=1,
     )
+
+
+def test_ray_backend_runs_a_job_end_to_end(
+    local_ray: None, tmp_path: Path, database: Databases
+) -> None:
+    settings = ray_settings(tmp_path, database)
     store = open_store(settings)
     repo = JobRepository(store)
     spec = JobSpec(
@@ -85,13 +89,7 @@ def test_a_ray_worker_killed_mid_job_is_resumed_from_its_checkpoint(
     supervisor sees it, and the job resumes from its checkpoint in a new task and finishes."""
     if database.name == "postgresql":
         pytest.skip("run once, on SQLite: what is under test is the Ray backend, not the store")
-    data_dir = tmp_path / "data"
-    settings = get_settings(
-        data_dir=data_dir,
-        database_url=database.url_for(data_dir),
-        job_backend="ray",
-        torch_threads=1,
-    )
+    settings = ray_settings(tmp_path, database)
     store = open_store(settings)
     repo = JobRepository(store)
     spec = JobSpec(

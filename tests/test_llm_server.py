@@ -23,7 +23,7 @@ from tiny_gguf import write_tiny_gguf
 
 from hybrid_agent.agent import HybridAgent
 from hybrid_agent.config import PlannerSettings
-from hybrid_agent.contracts import Cadence, PlannerCall
+from hybrid_agent.contracts import Cadence, EpisodeRecord, PlannerCall
 from hybrid_agent.envs import make_env
 from hybrid_agent.executor.checkpoint import load_executor
 from hybrid_agent.planner import LLMPlanner
@@ -186,16 +186,21 @@ def cartpole_agent(planner: LLMPlanner, mode: str, **cadence: Any) -> HybridAgen
     )
 
 
+def play_cartpole(agent: HybridAgent, planner: LLMPlanner) -> EpisodeRecord:
+    """One CartPole episode (seed 0); the planner is closed afterwards, as the service does."""
+    env = make_env("CartPole-v1", seed=0)
+    try:
+        return agent.run_episode(env, seed=0)
+    finally:
+        env.close()
+        planner.close()
+
+
 def test_an_async_cartpole_episode_records_every_call_it_sent(llama: LlamaServer) -> None:
     planner = LLMPlanner(settings=settings_for(llama))
     agent = cartpole_agent(planner, "async", every_n=20)
     before = llama.completions_served()
-    env = make_env("CartPole-v1", seed=0)
-    try:
-        record = agent.run_episode(env, seed=0)
-    finally:
-        env.close()
-        planner.close()
+    record = play_cartpole(agent, planner)
     assert record.length == 500  # the shipped model balances the pole to the time limit
     sent = llama.completions_served() - before
     assert sent >= 1
@@ -217,12 +222,7 @@ def test_a_server_killed_mid_episode_falls_back_cleanly(tmp_path: Path) -> None:
 
         agent = cartpole_agent(planner, "sync", every_n=50)
         agent.on_call = kill_after_the_first_answer
-        env = make_env("CartPole-v1", seed=0)
-        try:
-            record = agent.run_episode(env, seed=0)
-        finally:
-            env.close()
-            planner.close()
+        record = play_cartpole(agent, planner)
     calls = record.planner_calls
     assert record.length == 500 and len(calls) == 10  # every 50 steps, none lost
     assert outcome(calls[0]) in ANSWERED
