@@ -168,7 +168,8 @@
     group.add(new Plot.RasterChart(plots, { id: "actions", title: "Actions", xDomain, onPick: pick, names: e.action_names, values: steps.actions }));
     const ticks = calls.map((c, i) => ({
       kind: "call", index: i, call: c, at: c.effective_step ?? c.requested_at_step ?? 0,
-      cls: c.outcome === "fallback" ? "src-fallback" : c.backend === "llm" ? "src-llm" : "src-rules",
+      // an abandoned call (still running when the episode ended) gave no answer either
+      cls: c.outcome === "fallback" || c.outcome === "abandoned" ? "src-fallback" : c.backend === "llm" ? "src-llm" : "src-rules",
       tooltip: `${c.capability} call · ${c.backend} · ${c.outcome} · ${fmtNum(c.latency_ms)} ms · took effect at ${c.effective_step ?? "–"}`,
     }));
     group.add(new Plot.BandChart(plots, { id: "strategies", title: "Strategies (rules · llm · fallback · expired) and planner calls", xDomain, onPick: pick,
