@@ -20,14 +20,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+M_ARENA_MAX = -8  # glibc's mallopt parameter (malloc.h)
+
+
+def limit_malloc_arenas(n: int) -> bool:
+    """Cap glibc's malloc arenas at ``n`` (0: leave glibc's default, 8 per core); True if set.
+
+    Every thread that allocates while the others hold their arenas gets one of its own, and
+    freed memory stays in the arena it came from: under the service's mixed load (episode
+    workers, the threadpool of sync routes, job supervision) RSS then grows in steps that
+    never come back (benchmarks/RESULTS.md, "Soak": +174 MiB an hour with glibc's default,
+    +11 with 2 arenas, at no cost in act throughput). Done before the heavy imports start
+    threads; a no-op off glibc.
+    """
+    if n <= 0 or not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # musl or another libc: its allocator has no arenas to cap
+        return False
+    return bool(libc.mallopt(M_ARENA_MAX, n))
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
 
-    import uvicorn
     from pydantic import ValidationError
 
-    from api.app import create_app
-    from api.auth import check_bind
     from hybrid_agent.config import get_settings
 
     overrides = {
@@ -42,6 +63,12 @@ def run(args: argparse.Namespace) -> int:
             where = ".".join(str(part) for part in error["loc"]) or "settings"
             print(f"hybrid-agent serve: invalid setting {where}: {error['msg']}", file=sys.stderr)
         return 2
+    limit_malloc_arenas(settings.malloc_arena_max)
+    import uvicorn
+
+    from api.app import create_app
+    from api.auth import check_bind
+
     try:
         check_bind(settings.host, settings)
     except ValueError as e:

@@ -204,6 +204,13 @@ class Settings(BaseSettings):
         description="`/readyz` answers 503 (`low-disk`) when the data directory's file system "
         "has less free space than this, before episode and job writes start failing.",
     )
+    malloc_arena_max: int = Field(
+        2,
+        ge=0,
+        le=1024,
+        description="glibc malloc arenas of `hybrid-agent serve` (0: glibc's default of 8 per "
+        "core, under which the service's RSS grows in steps under mixed load).",
+    )
     store_retry_s: float = Field(
         120.0,
         ge=0,
