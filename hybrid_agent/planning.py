@@ -291,7 +291,7 @@ class PlanningLoop:
 
     def _reap(self) -> None:
         """Record the late calls that are done; keep the others pending."""
-        late, self._abandoned = self._abandoned, []  # _record may trim, which reaps again
+        late, self._abandoned = self._abandoned, []
         for pending in late:
             if pending.future.done():
                 self._settle(pending, 0.0)
@@ -503,15 +503,13 @@ class PlanningLoop:
 
     def _trim(self) -> None:
         """Past ``2 * keep``: keep the newest ``keep`` changes and calls (no one reads the
-        older ones), and forget late answers that already arrived."""
+        older ones; late answers are recorded, not kept, as they arrive: ``_reap``)."""
         keep = self.keep
         if keep is None:
             return
         for history in (self.strategies, self.calls):
             if len(history) > 2 * keep:
                 del history[: len(history) - keep]
-        if len(self._abandoned) > 2 * keep:
-            self._reap()
 
 
 def _push(history: list[Any], value: Any, window: int) -> None:
