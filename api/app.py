@@ -1,17 +1,17 @@
 """The app factory: ``create_app(settings)`` builds the FastAPI app with its lifespan.
 
-The lifespan opens the store (running migrations), takes this instance's lease, marks episodes
-a previous run left behind as failed and deletes orphaned artifacts, registers the shipped and
-``models_dir`` executors, starts the episode runner (a thread pool: episodes never run on the
-event loop) and the session manager, then enters the hooks listed in ``api.routers.LIFESPANS``.
-While it runs it renews the lease and fails the episodes of instances whose lease ran out.
+The lifespan speaks for HTTP only: it starts a :class:`hybrid_agent.serving.ServiceRuntime`
+(store and migrations, instance lease, recovery of what a previous run left behind, model
+registration, episode runner, sessions, act batcher, job supervisor, and the threads that renew
+the lease and close idle sessions), puts its parts on ``app.state`` for the routers and
+dependencies, enters the hooks listed in ``api.routers.LIFESPANS``, and stops the runtime at
+shutdown.
 """
 
 from __future__ import annotations
 
 import asyncio
 import gc
-import logging
 from collections.abc import AsyncIterator
 from contextlib import AsyncExitStack, asynccontextmanager
 
@@ -27,20 +27,8 @@ from api.middleware import BodyLimitMiddleware, MetricsMiddleware
 from api.routers import LIFESPANS, ROUTERS, system
 from api.routers.sessions import ActFastPath
 from hybrid_agent.config import Settings, get_settings
-from hybrid_agent.executor.batching import ActBatcher
-from hybrid_agent.serving import EpisodeRunner, ExecutorCache, SessionManager, register_models
-from hybrid_agent.store import (
-    EpisodeRepository,
-    InstanceRepository,
-    ModelRegistry,
-    Store,
-    open_store,
-)
-from hybrid_agent.store.episodes import new_owner
-from hybrid_agent.store.errors import describe, unavailable
-
-log = logging.getLogger(__name__)
-VIDEO_PINBALL = "ALE/VideoPinball-v5"
+from hybrid_agent.serving import ServiceRuntime
+from hybrid_agent.training.supervisor import SupervisorOptions
 
 
 def _operation_id(route: APIRoute) -> str:
@@ -48,32 +36,24 @@ def _operation_id(route: APIRoute) -> str:
     return route.name
 
 
-async def _keep_lease(store: Store, owner: str, lease_s: float, runner: EpisodeRunner) -> None:
-    """Renew this instance's lease, fail the episodes of instances whose lease ran out
-    (another host's, or one killed without its shutdown: store/instances.py), and this
-    instance's own episodes that none of its workers holds any more (``runner.sweep``)."""
-    instances, episodes = InstanceRepository(store), EpisodeRepository(store)
-    while True:
-        await asyncio.sleep(lease_s / 3)
-        try:
-            await asyncio.to_thread(instances.beat, owner)
-            failed = await asyncio.to_thread(episodes.fail_abandoned, owner=owner, lease_s=lease_s)
-            if failed:
-                log.info("%d episodes of instances whose lease expired failed", failed)
-            await asyncio.to_thread(instances.forget_expired, lease_s=lease_s)
-            await asyncio.to_thread(runner.sweep)
-        except Exception as e:  # a passing database error must not end the lease for good
-            if unavailable(e):  # one line per renewal, not a traceback
-                log.warning("renewing the instance lease: store unavailable (%s)", describe(e))
-            else:
-                log.exception("renewing the instance lease failed")
-
-
-async def _expire_sessions(sessions: SessionManager, metrics: Metrics) -> None:
-    while True:
-        await asyncio.sleep(min(30.0, sessions.ttl_s / 2))
-        if sessions.expire():
-            metrics.sessions_open.set(len(sessions))
+def _runtime(app: FastAPI) -> ServiceRuntime:
+    """The app's runtime, built from its settings and ``create_app``'s knobs. An
+    ``app.state.job_options`` (a :class:`SupervisorOptions`) set before startup tunes the job
+    supervisor — tests use that for short heartbeat timeouts."""
+    settings: Settings = app.state.settings
+    metrics: Metrics = app.state.metrics
+    job_options: SupervisorOptions | None = getattr(app.state, "job_options", None)
+    return ServiceRuntime(
+        settings,
+        episode_workers=app.state.episode_workers,
+        session_ttl_s=app.state.session_ttl_s,
+        max_sessions=app.state.max_sessions,
+        job_options=job_options,
+        on_call=metrics.count_planner_call,
+        on_finished=metrics.count_episode,
+        on_batch=lambda size, _seconds: metrics.act_batch_size.observe(size),
+        on_sessions=metrics.sessions_open.set,
+    )
 
 
 @asynccontextmanager
@@ -83,52 +63,20 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         import torch
 
         torch.set_num_threads(settings.torch_threads)
-    store = open_store(settings)
-    app.state.store = store
-    owner = new_owner()
-    InstanceRepository(store).beat(owner)
-    failed, removed = EpisodeRepository(store).recover(
-        owner=owner, lease_s=settings.instance_lease_s
-    )
-    if failed or removed:
-        log.info("recovered: %d interrupted episodes failed, orphans removed: %s", failed, removed)
-    registry = ModelRegistry(store)
-    names, app.state.models_skipped = register_models(registry, settings)
-    log.info("executors registered: %s", ", ".join(names) or "none")
-    if registry.default_for(VIDEO_PINBALL) is None:
-        log.info(
-            "no %s executor is registered: its episodes and sessions use an untrained one "
-            "(reported as untrained: true)",
-            VIDEO_PINBALL,
-        )
-    app.state.executors = executors = ExecutorCache(registry)
-    metrics: Metrics = app.state.metrics
-    app.state.runner = runner = EpisodeRunner(
-        store=store,
-        settings=settings,
-        executors=executors,
-        owner=owner,
-        workers=app.state.episode_workers,
-        on_call=metrics.count_planner_call,
-        on_finished=metrics.count_episode,
-    )
-    app.state.sessions = sessions = SessionManager(
-        settings=settings, ttl_s=app.state.session_ttl_s, max_sessions=app.state.max_sessions
-    )
-    app.state.act_batcher = batcher = (
-        ActBatcher(
-            max_batch=settings.act_batch_max,
-            window_s=settings.act_batch_window_ms / 1000.0,
-            max_queue=settings.act_batch_queue,
-            alone_s=settings.act_batch_alone_ms / 1000.0,
-            on_batch=lambda size, _seconds: metrics.act_batch_size.observe(size),
-        )
-        if settings.act_batch_max > 1
-        else None
-    )
-    expiry = asyncio.create_task(_expire_sessions(sessions, app.state.metrics))
-    lease = asyncio.create_task(_keep_lease(store, owner, settings.instance_lease_s, runner))
+    runtime = _runtime(app)
+    app.state.runtime = runtime
     try:
+        # Off the event loop: it migrates the database and loads models (and, with the Ray
+        # backend, connects to a cluster). A failed start has stopped what it started.
+        await asyncio.to_thread(runtime.start)
+        app.state.store = runtime.store
+        app.state.owner = runtime.owner
+        app.state.models_skipped = runtime.models_skipped
+        app.state.executors = runtime.executors
+        app.state.runner = runtime.runner
+        app.state.sessions = runtime.sessions
+        app.state.act_batcher = runtime.act_batcher
+        app.state.jobs = runtime.jobs
         async with AsyncExitStack() as hooks:
             for hook in LIFESPANS:
                 await hooks.enter_async_context(hook(app))
@@ -142,14 +90,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             app.state.ready = False
     finally:
         app.state.ready = False
-        expiry.cancel()
-        lease.cancel()
-        sessions.close_all()
-        if batcher is not None:
-            await asyncio.to_thread(batcher.close)
-        await asyncio.to_thread(runner.stop)
-        await asyncio.to_thread(InstanceRepository(store).leave, owner)
-        store.close()
+        await asyncio.to_thread(runtime.stop)
 
 
 def create_app(

@@ -6,19 +6,17 @@ check (``api.auth.APIKeyMiddleware``). Route ``name=`` values become the OpenAPI
 so keep them unique and stable. Routes are matched in order: the sessions router comes first
 because its act route is the latency-critical one.
 
-To run something for the app's lifetime (e.g. a job supervisor), append to :data:`LIFESPANS` a
-callable ``hook(app) -> async context manager``. Hooks are entered in order after the core
-services are on ``app.state`` (``settings``, ``store``, ``metrics``, ``runner``, ``sessions``,
-``executors``) and exited in reverse order before those are closed::
+The service's background work (store, lease, runner, sessions, act batcher, job supervisor) is
+:class:`hybrid_agent.serving.ServiceRuntime`, started by the app's lifespan. For something of
+the web layer to run for the app's lifetime, append to :data:`LIFESPANS` a callable
+``hook(app) -> async context manager``. Hooks are entered in order once the runtime has started
+and its parts are on ``app.state`` (``settings``, ``store``, ``metrics``, ``runner``,
+``sessions``, ``executors``, ``jobs`` ...) and exited in reverse order before it stops::
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        app.state.jobs = Supervisor(app.state.store, app.state.settings)
-        app.state.jobs.start()
-        try:
-            yield
-        finally:
-            app.state.jobs.stop()
+        AnalysisRepository(app.state.store).recover()
+        yield
 """
 
 from __future__ import annotations
@@ -39,4 +37,4 @@ ROUTERS: list[APIRouter] = [
     analyses.router,
     jobs.router,
 ]
-LIFESPANS: list[Lifespan] = [analyses.lifespan, jobs.lifespan]
+LIFESPANS: list[Lifespan] = [analyses.lifespan]

@@ -1,8 +1,9 @@
 """``/v1/jobs``: submit training and curriculum jobs, watch them (SSE), cancel them.
 
 Jobs never run here: ``POST`` stores the validated spec as a ``queued`` job and wakes the
-supervisor (started by :func:`lifespan`), which runs it in a worker process or on Ray. Everything
-a route returns is read from the store, so it survives a restart of the service.
+supervisor (``app.state.jobs``, started by :class:`hybrid_agent.serving.ServiceRuntime`), which
+runs it in a worker process or on Ray. Everything a route returns is read from the store, so it
+survives a restart of the service.
 """
 
 from __future__ import annotations
@@ -11,11 +12,10 @@ import asyncio
 import json
 import time
 from collections.abc import AsyncIterator, Callable
-from contextlib import asynccontextmanager
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, FastAPI, Query, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
@@ -30,7 +30,7 @@ from hybrid_agent.config import Settings
 from hybrid_agent.store import JobEventRow, JobRow, ModelRegistry
 from hybrid_agent.store.jobs import TERMINAL, JobRepository
 from hybrid_agent.training.spec import JobSpec
-from hybrid_agent.training.supervisor import JobSupervisor, SupervisorOptions
+from hybrid_agent.training.supervisor import JobSupervisor
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -378,27 +378,3 @@ class _CountedStream(StreamingResponse):
             await super().__call__(scope, receive, send)
         finally:
             self._on_close()
-
-
-@asynccontextmanager
-async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    """Run the job supervisor for the app's lifetime (``api.routers.LIFESPANS``).
-
-    ``app.state.job_options`` (a :class:`SupervisorOptions`), when set before startup, tunes
-    it — tests use that for short heartbeat timeouts; else ``settings.job_stale_after_s`` sets
-    when a job without a heartbeat is lost.
-    """
-    settings = app.state.settings
-    options: SupervisorOptions | None = getattr(app.state, "job_options", None)
-    if options is None:
-        options = SupervisorOptions(stale_after_s=settings.job_stale_after_s)
-    # Off the event loop: with the Ray backend this connects to (or starts) a cluster.
-    supervisor = await run_in_threadpool(
-        JobSupervisor, store=app.state.store, settings=settings, options=options
-    )
-    app.state.jobs = supervisor
-    supervisor.start()
-    try:
-        yield
-    finally:
-        await run_in_threadpool(supervisor.stop)
