@@ -61,11 +61,13 @@ def add_config_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def our_config(preset: str, assignments: Sequence[str], **fixed: Any) -> DQNConfig:
-    """``preset`` with the benchmark's own overrides, then the ``--set`` ones, validated."""
+    """``preset`` with the benchmark's own overrides, then the ``--set`` ones (flat or grouped
+    keys), validated."""
     from hybrid_agent.executor import ConfigError, get_preset, load_config, parse_assignments
 
     try:
-        return load_config(get_preset(preset), **{**fixed, **parse_assignments(list(assignments))})
+        own = load_config(get_preset(preset), **fixed)
+        return load_config(own, **parse_assignments(list(assignments)))
     except ConfigError as error:
         sys.exit(f"--set: {error}")
 

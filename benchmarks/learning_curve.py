@@ -271,7 +271,7 @@ def train(
         log(f"[learning_curve] {asdict(row)}")
 
     def on_step(progress: Any) -> None:
-        every = dqn.config.checkpoint_every
+        every = dqn.config.schedule.checkpoint_every
         if every and progress.step % every == 0:  # the checkpoint of this step is written
             record_seconds(clock_path, progress.step, clock.seconds)
         # the last point is taken after learn(), with as many games as the random agent had

@@ -108,14 +108,14 @@ def run_ours(args: argparse.Namespace) -> dict[str, Any]:
 
     set_threads(args.threads)
     config = seed_config(args)
-    total = config.learning_starts + args.steps
-    clock = PhaseClock(config.learning_starts)
+    total = config.schedule.learning_starts + args.steps
+    clock = PhaseClock(config.schedule.learning_starts)
     dqn = DQN(config=config, env_id=ENV_ID, seed=args.seed)  # no run_dir: no metric files
     dqn.learn(total, callback=lambda progress: clock.tick(progress.step), progress_bar=False)
     seconds = clock.elapsed()
     replay_bytes, capacity = dqn.replay.nbytes, dqn.replay.capacity
     return {
-        "learning_starts": config.learning_starts,
+        "learning_starts": config.schedule.learning_starts,
         "sps": args.steps / seconds,
         "train_seconds": seconds,
         "replay_bytes": replay_bytes,
@@ -126,28 +126,31 @@ def run_ours(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def sb3_kwargs(config: DQNConfig, total_steps: int) -> dict[str, Any]:
-    """SB3 DQN arguments equivalent to our config (SB3's names, which our config shares)."""
+    """SB3 DQN arguments equivalent to our config (SB3's names, which our config's groups
+    share: a group's field is the SB3 argument of the same name)."""
     import torch
 
-    optimizer_kwargs: dict[str, float] = {"eps": config.optimizer_eps}
-    if config.optimizer == "rmsprop":
-        optimizer_kwargs["alpha"] = config.rmsprop_alpha
-    optimizer = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[config.optimizer]
-    if config.loss != "huber":
-        raise ValueError(f"SB3's DQN has only the Huber loss, the config asks for {config.loss}")
+    opt, replay, schedule = config.optimisation, config.replay, config.schedule
+    explore = config.exploration
+    optimizer_kwargs: dict[str, float] = {"eps": opt.optimizer_eps}
+    if opt.optimizer == "rmsprop":
+        optimizer_kwargs["alpha"] = opt.rmsprop_alpha
+    optimizer = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[opt.optimizer]
+    if opt.loss != "huber":
+        raise ValueError(f"SB3's DQN has only the Huber loss, the config asks for {opt.loss}")
     return {
-        "learning_rate": config.learning_rate,
-        "buffer_size": config.buffer_size,
-        "learning_starts": config.learning_starts,
-        "batch_size": config.batch_size,
-        "gamma": config.gamma,
-        "tau": config.tau,
-        "train_freq": config.train_freq,
-        "gradient_steps": config.gradient_steps,
-        "target_update_interval": config.target_update_interval,
-        "max_grad_norm": config.max_grad_norm or math.inf,  # SB3 always clips; inf = never
-        "exploration_initial_eps": config.exploration_initial_eps,
-        "exploration_final_eps": config.exploration_final_eps,
+        "learning_rate": opt.learning_rate,
+        "buffer_size": replay.buffer_size,
+        "learning_starts": schedule.learning_starts,
+        "batch_size": opt.batch_size,
+        "gamma": opt.gamma,
+        "tau": opt.tau,
+        "train_freq": schedule.train_freq,
+        "gradient_steps": schedule.gradient_steps,
+        "target_update_interval": schedule.target_update_interval,
+        "max_grad_norm": opt.max_grad_norm or math.inf,  # SB3 always clips; inf = never
+        "exploration_initial_eps": explore.exploration_initial_eps,
+        "exploration_final_eps": explore.exploration_final_eps,
         # SB3's decay is a fraction of the whole run; this fraction ends it at the same absolute
         # step as ours (SB3's linear schedule accepts fractions > 1 for runs shorter than that).
         "exploration_fraction": config.exploration_horizon(total_steps) / total_steps,
@@ -164,8 +167,8 @@ def run_sb3(args: argparse.Namespace) -> dict[str, Any]:
 
     set_threads(args.threads)
     config = seed_config(args)
-    total = config.learning_starts + args.steps
-    clock = PhaseClock(config.learning_starts)
+    total = config.schedule.learning_starts + args.steps
+    clock = PhaseClock(config.schedule.learning_starts)
 
     class Tick(BaseCallback):
         def _on_step(self) -> bool:
@@ -191,7 +194,7 @@ def run_sb3(args: argparse.Namespace) -> dict[str, Any]:
     arrays = [getattr(rb, name, None) for name in names]
     replay_bytes = sum(a.nbytes for a in arrays if a is not None)
     return {
-        "learning_starts": config.learning_starts,
+        "learning_starts": config.schedule.learning_starts,
         "sps": args.steps / seconds,
         "train_seconds": seconds,
         "replay_bytes": replay_bytes,

@@ -79,7 +79,7 @@ def _batches(config: Any, obs_shape: tuple[int, ...], n_actions: int, n: int) ->
     from hybrid_agent.executor.replay import ReplaySample
 
     rng = np.random.default_rng(0)
-    b = config.batch_size
+    b = config.optimisation.batch_size
     frames = (b, *obs_shape)
     return [
         ReplaySample(
@@ -87,7 +87,7 @@ def _batches(config: Any, obs_shape: tuple[int, ...], n_actions: int, n: int) ->
             actions=rng.integers(0, n_actions, b),
             returns=rng.random(b, dtype=np.float32),
             next_obs=rng.integers(0, 256, frames, dtype=np.uint8),
-            discounts=np.full(b, config.gamma**config.n_step, np.float32),
+            discounts=np.full(b, config.optimisation.gamma**config.replay.n_step, np.float32),
             indices=np.arange(b),
         )
         for _ in range(n)
@@ -187,7 +187,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     fixed = {} if args.batch_size is None else {"batch_size": args.batch_size}
     config = our_config(args.preset, args.set, **fixed)
-    if config.network != "nature_cnn":
+    batch_size = config.optimisation.batch_size
+    if config.network.kind != "nature_cnn":
         raise SystemExit(f"--preset {args.preset}: this profiles the Atari CNN's update")
     obs_shape, n_actions = (4, 84, 84), 6
     batches = _batches(config, obs_shape, n_actions, args.updates)
@@ -197,18 +198,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     ops = profile_ops(eager, batches)
     compute = sum(o["share"] for o in ops if o["op"] in COMPUTE_OPS)
     print_table(
-        f"top ops of {args.updates} updates ({args.preset}, batch {config.batch_size}, "
+        f"top ops of {args.updates} updates ({args.preset}, batch {batch_size}, "
         f"bf16 {bf16_enabled(config)}, {args.threads} thread(s))",
         ["op", "self CPU share", "calls"],
         [[o["op"], f"{o['share']:.1%}", o["calls"]] for o in ops[:12]],
     )
     print(f"convolutions + matrix products: {compute:.1%} of self CPU time")
     layers = layer_costs(
-        eager.online, config.batch_size, mixed=eager.mixed_precision, calls=args.updates * 3
+        eager.online, batch_size, mixed=eager.mixed_precision, calls=args.updates * 3
     )
     sums = arithmetic(layers)
     print_table(
-        f"each layer alone (batch {config.batch_size})",
+        f"each layer alone (batch {batch_size})",
         ["layer", "forward ms", "forward + backward ms"],
         [
             [r["layer"], round(r["forward_ms"], 2), round(r["forward_backward_ms"], 2)]
@@ -226,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "benchmark": "update_profile",
         **machine_info(args.threads),
         "preset": args.preset,
-        "batch_size": config.batch_size,
+        "batch_size": batch_size,
         "bf16": bf16_enabled(config),
         "config_overrides": list(args.set),
         "top_ops": ops[:12],

@@ -157,7 +157,7 @@ def write_random_checkpoint(path: Path, env_id: str = "CartPole-v1", *, seed: in
     network = build_q_network(config, shape, len(names), speed=False)
     meta = make_meta(
         env_id=env_id,
-        config=config.model_copy(update={"bf16": False, "channels_last": False}),
+        config=config.replace(bf16=False, channels_last=False),
         network=network,
         obs_dtype=str(dtype),
         action_names=names,

@@ -87,7 +87,7 @@ def test_resume_restores_optimizer_replay_and_rng_exactly(trained: tuple[DQN, Pa
     # A copy of the original, to advance it without disturbing the shared fixture.
     original = DQN.load(path, resume=True)
     for model in (resumed, original):
-        batch = model.replay.sample(SMALL.batch_size)
+        batch = model.replay.sample(SMALL.optimisation.batch_size)
         model.update.step(batch)
     for a, b in zip(resumed.q_net.parameters(), original.q_net.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
@@ -189,7 +189,7 @@ def test_weights_that_do_not_fit_the_metadata_are_rejected(
     _, path = trained
     bad = copy_of(path, tmp_path)
     meta = json.loads((bad / "meta.json").read_text())
-    meta["config"]["hidden_sizes"] = [64, 32]
+    meta["config"]["network"]["hidden_sizes"] = [64, 32]
     (bad / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match=r"tensor 'body\.0\.\w+' is \(32"):
         load_executor(bad)

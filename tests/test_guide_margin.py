@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -229,3 +230,15 @@ def test_a_checkpoint_names_the_planner_whose_rules_its_guide_margin_taught(
     _learn_under(resumed, planner, 120)
     resumed.close()
     assert planner.told and set(planner.told) == {None}
+
+
+def test_training_says_when_its_guide_margin_can_do_nothing() -> None:
+    config = load_config({"preset": "cartpole", "learning_starts": 50, "guide_margin": 0.8})
+    dqn = DQN(config=config, env_id="CartPole-v1", seed=0)
+    with pytest.warns(UserWarning, match="no strategist") as caught:
+        dqn.learn(5)
+    assert "guide_margin=0.8" in str(caught[0].message)
+    with warnings.catch_warnings():  # with strategies, the margin has rules to learn from
+        warnings.simplefilter("error")
+        _learn_under(dqn, PushRightWhenLeaning(), 5)
+    dqn.close()

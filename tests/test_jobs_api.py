@@ -77,6 +77,14 @@ def wait_job(client: httpx.Client, job_id: str, until: Any, timeout_s: float = 1
             "body.config.learning_rate",
         ),
         (
+            {
+                "env_id": "CartPole-v1",
+                "total_steps": 1000,
+                "config": {"optimisation": {"learning_rate": 5}},
+            },
+            "body.config.optimisation.learning_rate",
+        ),
+        (
             {"env_id": "CartPole-v1", "total_steps": 1000, "config": {"lr": 0.1}},
             "body.config.lr",
         ),
@@ -106,7 +114,7 @@ def wait_job(client: httpx.Client, job_id: str, until: Any, timeout_s: float = 1
             "body.curriculum",
         ),
         ({"env_id": "CartPole-v1", "total_steps": 1000, "priority": 1}, "body.priority"),
-        (
+        (  # a removed option (benchmarks/RESULTS.md)
             {"env_id": "CartPole-v1", "total_steps": 1000, "config": {"train_lookahead": True}},
             "body.config.train_lookahead",
         ),

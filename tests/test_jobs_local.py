@@ -383,7 +383,7 @@ def test_train_command_runs_a_curriculum_file_through_the_job_system(
         model = ModelRegistry(store).get("cli-model")
         assert model is not None and model.meta["steps_trained"] == 1_000
         assert [s["name"] for s in model.lineage["curriculum"]] == ["short", "full"]
-        assert model.lineage["config"]["learning_starts"] == 100
+        assert model.lineage["config"]["schedule"]["learning_starts"] == 100
         # the total budget cut the second stage short
         assert [(t["to_stage"], t["step"], t["reason"]) for t in model.lineage["transitions"]] == [
             ("full", 600, "budget"),

@@ -29,7 +29,7 @@ def test_cartpole_preset_solves_within_budget(tmp_path: Path) -> None:
 
     def stop_when_solved(progress: TrainProgress) -> bool:
         mean = progress.last_eval_mean
-        if progress.step % config.eval_every == 0 and mean is not None and mean >= SOLVED:
+        if progress.step % config.schedule.eval_every == 0 and mean is not None and mean >= SOLVED:
             solved_at.append(progress.step)
             return False
         return True
@@ -37,7 +37,7 @@ def test_cartpole_preset_solves_within_budget(tmp_path: Path) -> None:
     dqn.learn(BUDGET, callback=stop_when_solved)
     assert solved_at, f"not solved in {BUDGET} steps; last eval {dqn.last_eval_returns}"
     evals = [r["eval/mean_reward"] for r in read_metrics(tmp_path) if "eval/mean_reward" in r]
-    assert evals[-1] >= SOLVED and len(evals) == solved_at[0] // config.eval_every
+    assert evals[-1] >= SOLVED and len(evals) == solved_at[0] // config.schedule.eval_every
     assert dqn.last_eval_returns is not None and len(dqn.last_eval_returns) == 20
 
 

@@ -22,7 +22,7 @@ from hybrid_agent.executor.config import (
     parse_presets,
     preset_for_env,
 )
-from hybrid_agent.training.train_command import resolve
+from hybrid_agent.commands.train import resolve
 
 # ----------------------------------------------------------------- the constants before the move
 # A copy of the Python presets as they were before presets.toml held them: the expected values.
@@ -80,21 +80,19 @@ _VIDEOPINBALL_SEED = DQNConfig(
         rationale="Seed study: a lost ball costs 100 points of training signal.",
     ),
 )
-_VIDEOPINBALL = _VIDEOPINBALL_SEED.model_copy(
-    update={
-        "optimizer": "adam",
-        "learning_rate": 1e-4,
-        "optimizer_eps": 1.5e-4,
-        "n_step": 3,
-        "value_rescale": True,
-        "terminal_on_life_loss": True,
-        "exploration_final_eps": 0.01,
-        "exploration_steps": 100_000,
-        "target_update_interval": 2000,
-        "eval_episodes": 5,
-        "checkpoint_every": 25_000,
-        "reward_spec": None,
-    }
+_VIDEOPINBALL = _VIDEOPINBALL_SEED.replace(
+    optimizer="adam",
+    learning_rate=1e-4,
+    optimizer_eps=1.5e-4,
+    n_step=3,
+    value_rescale=True,
+    terminal_on_life_loss=True,
+    exploration_final_eps=0.01,
+    exploration_steps=100_000,
+    target_update_interval=2000,
+    eval_episodes=5,
+    checkpoint_every=25_000,
+    reward_spec=None,
 )
 OLD_PRESETS = {
     "cartpole": _CARTPOLE,
@@ -163,6 +161,7 @@ def _toml(value: Any) -> str:
 
 
 def _write_presets(configs: dict[str, DQNConfig]) -> str:
+    """The presets as a file, each group of each config an inline table."""
     lines = ["[env]", '"CartPole-v1" = "cartpole"', ""]
     for name, config in configs.items():
         lines += [f"[presets.{name}]", f'env_id = "{PRESET_ENVS[name]}"']
@@ -223,7 +222,7 @@ def test_a_missing_file_is_a_config_error(tmp_path: Path) -> None:
         load_presets(tmp_path / "nope.toml")
     good = tmp_path / "good.toml"
     good.write_text(GOOD)
-    assert load_presets(good).presets["small"].config.hidden_sizes == [8]
+    assert load_presets(good).presets["small"].config.network.hidden_sizes == [8]
 
 
 # ----------------------------------------------------------------- hybrid-agent train --env
@@ -271,7 +270,7 @@ def test_train_env_writes_the_full_config_to_run_json(
         "cartpole",
         {},
     )
-    expected = get_preset("cartpole").model_copy(update={"eval_every": 0})
+    expected = get_preset("cartpole").replace(eval_every=0)
     assert record["config"] == expected.model_dump(mode="json")
     assert set(record["config"]) == set(DQNConfig.model_fields)  # every field, not a diff
     assert json.loads(capsys.readouterr().out)["steps"] == 50

@@ -53,17 +53,17 @@ def test_updates_are_finite_and_logged(run: tuple[DQN, Path]) -> None:
     for record in trained:
         assert math.isfinite(record["train/loss"]) and math.isfinite(record["train/q_mean"])
         assert math.isfinite(record["train/grad_norm"])
-    expected_updates = (STEPS - LEARNING_STARTS) // dqn.config.train_freq
+    expected_updates = (STEPS - LEARNING_STARTS) // dqn.config.schedule.train_freq
     assert dqn.update.n_updates == expected_updates
     assert records[-1]["train/n_updates"] == expected_updates
     assert records[-1]["time/total_timesteps"] == STEPS
     assert records[-1]["rollout/exploration_rate"] == pytest.approx(
-        dqn.config.exploration_final_eps
+        dqn.config.exploration.exploration_final_eps
     )
     # Raw game score and shaped reward are reported apart (the preset shapes nothing).
     last = records[-1]
     assert last["rollout/ep_shaped_rew_mean"] == last["rollout/ep_rew_mean"]
-    assert dqn.config.value_rescale and dqn.config.terminal_on_life_loss
+    assert dqn.config.optimisation.value_rescale and dqn.config.optimisation.terminal_on_life_loss
     assert (run_dir / "tensorboard").is_dir()
 
 

@@ -3,7 +3,8 @@
 A checkpoint is a directory (docs/ARCHITECTURE.md, rule 6):
 
     model.safetensors   the acting network's weights (float32)
-    meta.json           CheckpointMeta: format version, env id, config, spaces, action names ...
+    meta.json           CheckpointMeta: format version, env id, config (grouped; older ones
+                        flat), spaces, action names ...
     state.safetensors   optional, for resume: target network, optimizer tensors, torch RNG
     state.json          optional, for resume: counters, optimizer hyper-parameters, numpy RNG
     replay.npz          optional, for resume: the replay (numpy, `allow_pickle=False`)
@@ -39,7 +40,7 @@ from hybrid_agent.contracts.checkpoint import (
     STATE_META_FILE,
     STEP_DIR_GLOB,
 )
-from hybrid_agent.executor.config import DQNConfig
+from hybrid_agent.executor.config import SAVED_CONTEXT, DQNConfig
 from hybrid_agent.executor.executor import Executor
 from hybrid_agent.executor.networks import QNetwork, build_q_network
 from hybrid_agent.executor.value_transform import ScoreUnits
@@ -214,7 +215,9 @@ def read_meta(path: PathLike) -> CheckpointMeta:
             f"(this code reads {FORMAT_VERSION})"
         )
     try:
-        return CheckpointMeta.model_validate(data)
+        # A saved config reads in any spelling its version wrote (flat before the groups), and
+        # drops the options removed since (config.REMOVED): the checkpoint loads as trained.
+        return CheckpointMeta.model_validate(data, context=SAVED_CONTEXT)
     except ValidationError as error:
         problems = "; ".join(
             f"{'.'.join(str(p) for p in e['loc']) or 'meta'}: {e['msg']}" for e in error.errors()

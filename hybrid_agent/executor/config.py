@@ -1,8 +1,38 @@
 """`DQNConfig`: every knob of the executor's training, bounded and described; presets; loading.
 
-Field names follow Stable-Baselines3 where SB3 has the same knob (`learning_rate`,
-`buffer_size`, `train_freq`, `target_update_interval`, `exploration_final_eps` ...), so a
-config reads the same to anyone who knows SB3 and the benchmarks can map one onto the other.
+A config is grouped by concern: five frozen sub-models and two top-level fields. Within a group
+the names are Stable-Baselines3's where SB3 has the same knob (`learning_rate`, `buffer_size`,
+`train_freq`, `target_update_interval`, `exploration_final_eps` ...), so a config reads the same
+to anyone who knows SB3 and the benchmarks can map one onto the other. Only the two kinds are
+renamed: `network` -> `network.kind`, `exploration` -> `exploration.kind`.
+
+    group           keys (a flat key is the key's own name; the two kinds' are the group's)
+    --------------  ---------------------------------------------------------------------------
+    network         kind (flat: `network`), hidden_sizes, dueling, bf16, channels_last
+    replay          buffer_size, n_step, checkpoint_replay
+    optimisation    optimizer, learning_rate, optimizer_eps, rmsprop_alpha, loss, max_grad_norm,
+                    batch_size, gamma, double_dqn, reward_clip, reward_scale, value_rescale,
+                    value_rescale_eps, guide_margin, guide_weight, terminal_on_life_loss, tau
+    exploration     kind (flat: `exploration`), exploration_initial_eps, exploration_final_eps,
+                    exploration_steps, exploration_fraction, boltzmann_initial_tau,
+                    boltzmann_final_tau
+    schedule        learning_starts, train_freq, gradient_steps, target_update_interval,
+                    eval_every, eval_episodes, eval_epsilon, checkpoint_every, log_every
+    (top level)     torch_threads, reward_spec
+
+Every reader of a config (`DQNConfig.model_validate`, `load_config` with files, mappings, a
+`preset` key and overrides, `--set KEY=VALUE`, presets.toml, a checkpoint's `meta.json`, a job
+spec's `config`) takes three spellings of a key, mixed freely: flat (`buffer_size = 10`, the
+names configs had before the groups, as every older checkpoint and run.json saved them),
+dotted (`"replay.buffer_size": 10`, as `--set replay.buffer_size=10`) and grouped
+(`replay = {buffer_size = 10}`, a `[replay]` table). `nest` maps them onto the groups (one
+`model_validator(mode="before")`); a key given in two spellings in one mapping is refused,
+naming both. `network = "nature_cnn"` and `exploration = "boltzmann"` (a string where a group
+is expected) are the flat kinds. `model_dump()` nests.
+
+Options that were measured and not kept are in `REMOVED`: a checkpoint's saved config that has
+one loads with it dropped (`SAVED_CONFIG` context); anywhere else it is an error that says
+where its measurement is recorded.
 """
 
 from __future__ import annotations
@@ -18,7 +48,15 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
 
 from hybrid_agent.contracts import EnvFamily, RewardSpec
 
@@ -29,13 +67,23 @@ class ConfigError(ValueError):
     """A config that does not validate; the message names every offending field."""
 
 
-class DQNConfig(BaseModel):
-    """Network, replay, update, exploration, evaluation and speed settings of one DQN run."""
+class ConfigKeyError(ConfigError):
+    """A key given in two spellings, or a removed option; ``key`` is the key as it was given."""
 
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(message)
+        self.key = key
+        self.message = message
+
+
+class _Group(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    # -- network
-    network: NetworkKind = Field(
+
+class NetworkConfig(_Group):
+    """The Q-network: its kind, its layers and heads, and how it runs."""
+
+    kind: NetworkKind = Field(
         "mlp", description="`mlp` for vector observations, `nature_cnn` for (4, 84, 84) frames."
     )
     hidden_sizes: list[Annotated[int, Field(ge=1, le=8192)]] = Field(
@@ -45,15 +93,28 @@ class DQNConfig(BaseModel):
         description="Fully connected layers after the torso (after the convolutions for CNNs).",
     )
     dueling: bool = Field(False, description="Separate value and advantage heads.")
+    bf16: bool | Literal["auto"] = Field(
+        False,
+        description="bfloat16 autocast for the convolutions (heads and loss stay fp32). "
+        '"auto": on when the CPU computes bfloat16 natively (AVX-512 BF16 or AMX); elsewhere '
+        "oneDNN emulates it, measured 6x slower per update on an AVX2-only CPU.",
+    )
+    channels_last: bool = Field(False, description="channels_last memory format for the CNN.")
 
-    # -- replay and targets
+
+class ReplayConfig(_Group):
+    """The replay: its capacity, the n-step returns it forms, whether checkpoints keep it."""
+
     buffer_size: int = Field(100_000, ge=1, le=10_000_000, description="Replay capacity.")
-    batch_size: int = Field(32, ge=1, le=4096, description="Transitions per gradient step.")
-    gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount factor.")
     n_step: int = Field(1, ge=1, le=20, description="Steps of reward summed per target.")
-    double_dqn: bool = Field(True, description="Online net picks the next action, target rates it.")
+    checkpoint_replay: bool = Field(
+        True, description="Checkpoints include the replay (`replay.npz`) for an exact resume."
+    )
 
-    # -- optimisation
+
+class OptimisationConfig(_Group):
+    """The update: optimizer, loss, targets, the training reward and the target network's rate."""
+
     optimizer: Literal["adam", "rmsprop"] = Field("adam", description="Optimizer.")
     learning_rate: float = Field(1e-4, gt=0.0, le=1.0, description="Optimizer step size.")
     optimizer_eps: float = Field(
@@ -63,6 +124,12 @@ class DQNConfig(BaseModel):
         0.99, gt=0.0, lt=1.0, description="RMSprop smoothing constant (ignored by Adam)."
     )
     loss: Literal["huber", "mse"] = Field("huber", description="Huber = smooth L1 (delta 1).")
+    max_grad_norm: float | None = Field(
+        10.0, gt=0.0, le=1e6, description="Clip the global gradient norm; null = no clipping."
+    )
+    batch_size: int = Field(32, ge=1, le=4096, description="Transitions per gradient step.")
+    gamma: float = Field(0.99, ge=0.0, le=1.0, description="Discount factor.")
+    double_dqn: bool = Field(True, description="Online net picks the next action, target rates it.")
     reward_clip: float | None = Field(
         None,
         gt=0.0,
@@ -93,35 +160,10 @@ class DQNConfig(BaseModel):
     guide_weight: float = Field(
         1.0, gt=0.0, le=100.0, description="Weight of the guide margin loss (DQfD's lambda_2)."
     )
-    train_lookahead: bool = Field(
-        False,
-        description="Apply the strategies' `lookahead` to training actions too (needs a "
-        "strategist in `learn` and an Atari env): an action the copy of the game replaces is "
-        "the one taken and stored, and the guide margin teaches it as a rule's action. Jobs "
-        "refuse it without those; `learn` warns.",
-    )
-    train_lookahead_losses: bool = Field(
-        False,
-        description="With `train_lookahead`: also store every try of the copy that lost a life "
-        "as a short episode in the replay, from the checked step to the lost life (terminal "
-        "there with `terminal_on_life_loss`), so the executor learns the drains its own games "
-        "show only a few times each. Needs unshaped rewards (the copy has no shaping).",
-    )
     terminal_on_life_loss: bool = Field(
         False,
         description="A lost life ends the bootstrapped return in the replay (the env plays on): "
         "losing a ball costs its whole future value, at the value's own scale.",
-    )
-    max_grad_norm: float | None = Field(
-        10.0, gt=0.0, le=1e6, description="Clip the global gradient norm; null = no clipping."
-    )
-    learning_starts: int = Field(
-        1000, ge=0, le=10_000_000, description="Env steps collected before the first update."
-    )
-    train_freq: int = Field(4, ge=1, le=100_000, description="Env steps between update rounds.")
-    gradient_steps: int = Field(1, ge=1, le=10_000, description="Gradient steps per round.")
-    target_update_interval: int = Field(
-        1000, ge=1, le=10_000_000, description="Env steps between target-network updates."
     )
     tau: float = Field(
         1.0,
@@ -130,8 +172,11 @@ class DQNConfig(BaseModel):
         description="Target update `target = tau*online + (1-tau)*target`; 1 = hard copy.",
     )
 
-    # -- exploration
-    exploration: Literal["epsilon", "boltzmann"] = Field(
+
+class ExplorationConfig(_Group):
+    """How training actions explore: epsilon-greedy or Boltzmann, and the decay of either."""
+
+    kind: Literal["epsilon", "boltzmann"] = Field(
         "epsilon", description="Epsilon-greedy or Boltzmann (softmax over Q / temperature)."
     )
     exploration_initial_eps: float = Field(1.0, ge=0.0, le=1.0, description="Epsilon at step 0.")
@@ -153,7 +198,24 @@ class DQNConfig(BaseModel):
         0.01, gt=0.0, le=1e6, description="Boltzmann temperature after the decay."
     )
 
-    # -- evaluation, checkpoints, logging
+    def horizon(self, total_steps: int) -> int:
+        """Length of the decay in env steps, for a first `learn(total_steps)`."""
+        if self.exploration_steps is not None:
+            return self.exploration_steps
+        return max(1, round(self.exploration_fraction * total_steps))
+
+
+class ScheduleConfig(_Group):
+    """When things happen, in env steps: updates, target syncs, evaluations, checkpoints, logs."""
+
+    learning_starts: int = Field(
+        1000, ge=0, le=10_000_000, description="Env steps collected before the first update."
+    )
+    train_freq: int = Field(4, ge=1, le=100_000, description="Env steps between update rounds.")
+    gradient_steps: int = Field(1, ge=1, le=10_000, description="Gradient steps per round.")
+    target_update_interval: int = Field(
+        1000, ge=1, le=10_000_000, description="Env steps between target-network updates."
+    )
     eval_every: int = Field(
         0, ge=0, le=100_000_000, description="Env steps between evaluations; 0 = never."
     )
@@ -164,45 +226,195 @@ class DQNConfig(BaseModel):
     checkpoint_every: int = Field(
         0, ge=0, le=100_000_000, description="Env steps between checkpoints; 0 = never."
     )
-    checkpoint_replay: bool = Field(
-        True, description="Checkpoints include the replay (`replay.npz`) for an exact resume."
-    )
     log_every: int = Field(1000, ge=1, le=10_000_000, description="Env steps between metrics.")
+
+
+# --------------------------------------------------------------------------- the key map
+
+GROUPS: Mapping[str, type[_Group]] = MappingProxyType(
+    {
+        "network": NetworkConfig,
+        "replay": ReplayConfig,
+        "optimisation": OptimisationConfig,
+        "exploration": ExplorationConfig,
+        "schedule": ScheduleConfig,
+    }
+)
+TOP_LEVEL = ("torch_threads", "reward_spec")
+# Flat key -> (group, field): a field's own name, except a group's `kind`, whose flat key is the
+# group's name (`network = "mlp"`, `exploration = "boltzmann"`), as the fields were once called.
+FLAT_KEYS: Mapping[str, tuple[str, str]] = MappingProxyType(
+    {
+        (group if field == "kind" else field): (group, field)
+        for group, model in GROUPS.items()
+        for field in model.model_fields
+    }
+)
+assert len(FLAT_KEYS) == sum(len(m.model_fields) for m in GROUPS.values()), "flat keys clash"
+assert not set(FLAT_KEYS) & set(TOP_LEVEL)
+
+# Options measured and not kept: flat key -> why it went and where the measurement is recorded.
+# A checkpoint's saved config drops them (it loads as trained); anywhere else they are refused.
+REMOVED: Mapping[str, str] = MappingProxyType(
+    {
+        "train_lookahead": "training actions through the strategies' lookahead gave no "
+        'measurable gain (benchmarks/RESULTS.md, "The lookahead in training")',
+        "train_lookahead_losses": "the copy's lost tries stored in the replay did not help "
+        '(benchmarks/RESULTS.md, "The copy teaches the losses")',
+    }
+)
+# Validation context of a config a run saved (meta.json, run.json): `REMOVED` keys are dropped.
+SAVED_CONFIG = "saved_config"
+SAVED_CONTEXT: Mapping[str, bool] = MappingProxyType({SAVED_CONFIG: True})
+
+
+def nest(values: Mapping[str, Any], *, saved: bool = False) -> dict[str, Any]:
+    """``values`` with every flat or dotted key moved into its group (what `DQNConfig` reads).
+
+    Flat (``buffer_size``), dotted (``replay.buffer_size``) and grouped
+    (``{"replay": {"buffer_size": ...}}``) keys mix freely; keys it does not know stay where they
+    are, for validation to name. Raises `ConfigKeyError` for a field given in two spellings and
+    for a `REMOVED` option, unless ``saved`` (a checkpoint's config), which drops those.
+    """
+    out: dict[str, Any] = {}
+    spelled: dict[tuple[str, str], str] = {}  # (group, field) -> the key it was given as
+
+    def table(group: str, key: str) -> dict[str, Any]:
+        slot = out.setdefault(group, {})
+        if not isinstance(slot, dict):
+            raise ConfigKeyError(key, f"{key}: given beside {group} = {slot!r}, not a table")
+        return slot
+
+    def put(group: str, field: str, value: Any, key: str) -> None:
+        slot = table(group, key)
+        if field in slot:
+            raise ConfigKeyError(
+                key,
+                f"{group}.{field} is given twice, as {spelled[group, field]!r} and as {key!r}: "
+                "give it once (flat and grouped keys name the same field)",
+            )
+        slot[field] = value
+        spelled[group, field] = key
+
+    for key, value in values.items():
+        if not isinstance(key, str):
+            out[key] = value  # validation names it
+        elif key in REMOVED:
+            if not saved:
+                raise ConfigKeyError(
+                    key, f"{key}: option removed, measured and not kept: {REMOVED[key]}"
+                )
+        elif key in GROUPS and isinstance(value, Mapping | BaseModel):
+            given = value.model_dump() if isinstance(value, BaseModel) else value
+            table(key, key)
+            for field, inner in given.items():
+                put(key, str(field), inner, f"{key}.{field}")
+        elif key in FLAT_KEYS:  # also `network = "nature_cnn"`: the kind
+            put(*FLAT_KEYS[key], value, key)
+        elif key in GROUPS:  # not a table: validation says so
+            if key in out:
+                raise ConfigKeyError(key, f"{key}: given beside keys of the {key} group")
+            out[key] = value
+        elif "." in key and key.split(".", 1)[0] in GROUPS:
+            group, field = key.split(".", 1)
+            put(group, field, value, key)
+        else:
+            out[key] = value
+    return out
+
+
+def merge_values(*layers: Mapping[str, Any]) -> dict[str, Any]:
+    """The layers' keys (any spelling), later layers winning field by field within a group."""
+    out: dict[str, Any] = {}
+    for layer in layers:
+        for key, value in nest(layer).items():
+            below = out.get(key)
+            if key in GROUPS and isinstance(value, dict) and isinstance(below, dict):
+                out[key] = {**below, **value}
+            else:
+                out[key] = value
+    return out
+
+
+def as_given(loc: tuple[str | int, ...], given: Mapping[str, Any]) -> tuple[str | int, ...]:
+    """A validation error's ``loc`` spelled as ``given`` spelled its key: ``("learning_rate",)``
+    for a flat ``learning_rate``, ``("optimisation.learning_rate",)`` for a dotted one; as it is
+    (``("optimisation", "learning_rate")``) otherwise."""
+    if len(loc) < 2 or loc[0] not in GROUPS:
+        return loc
+    group, field, *rest = str(loc[0]), str(loc[1]), *loc[2:]
+    flat = group if field == "kind" else field
+    grouped = flat in GROUPS and isinstance(given.get(flat), Mapping | BaseModel)
+    if FLAT_KEYS.get(flat) == (group, field) and flat in given and not grouped:
+        return (flat, *rest)
+    if f"{group}.{field}" in given:
+        return (f"{group}.{field}", *rest)
+    return loc
+
+
+class DQNConfig(BaseModel):
+    """Network, replay, update, exploration, evaluation and speed settings of one DQN run."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    network: NetworkConfig = Field(default_factory=NetworkConfig, description=NetworkConfig.__doc__)
+    replay: ReplayConfig = Field(default_factory=ReplayConfig, description=ReplayConfig.__doc__)
+    optimisation: OptimisationConfig = Field(
+        default_factory=OptimisationConfig, description=OptimisationConfig.__doc__
+    )
+    exploration: ExplorationConfig = Field(
+        default_factory=ExplorationConfig, description=ExplorationConfig.__doc__
+    )
+    schedule: ScheduleConfig = Field(
+        default_factory=ScheduleConfig, description=ScheduleConfig.__doc__
+    )
 
     # -- speed
     torch_threads: int | None = Field(
         None, ge=1, le=256, description="torch intra-op threads; null = leave torch's setting."
     )
-    bf16: bool | Literal["auto"] = Field(
-        False,
-        description="bfloat16 autocast for the convolutions (heads and loss stay fp32). "
-        '"auto": on when the CPU computes bfloat16 natively (AVX-512 BF16 or AMX); elsewhere '
-        "oneDNN emulates it, measured 6x slower per update on an AVX2-only CPU.",
-    )
-    channels_last: bool = Field(False, description="channels_last memory format for the CNN.")
 
     # -- reward shaping applied to the training env (raw game return is reported separately)
     reward_spec: RewardSpec | None = Field(
         None, description="Default shaping of this config; `DQN(reward_spec=...)` replaces it."
     )
 
+    @model_validator(mode="before")
+    @classmethod
+    def _grouped(cls, data: Any, info: ValidationInfo) -> Any:
+        if not isinstance(data, Mapping):
+            return data
+        context = info.context if isinstance(info.context, Mapping) else {}
+        try:
+            return nest(data, saved=bool(context.get(SAVED_CONFIG)))
+        except ConfigKeyError as error:
+            raise PydanticCustomError(
+                "config_key", "{message}", {"message": error.message}
+            ) from None
+
     @model_validator(mode="after")
     def _consistent(self) -> DQNConfig:
-        if self.batch_size > self.buffer_size:
-            raise ValueError(
-                f"batch_size ({self.batch_size}) must not exceed buffer_size ({self.buffer_size})"
-            )
-        if self.train_lookahead_losses and not self.train_lookahead:
-            raise ValueError("train_lookahead_losses needs train_lookahead (it keeps its tries)")
-        if self.train_lookahead_losses and self.reward_spec is not None:
-            raise ValueError("train_lookahead_losses needs unshaped rewards: the copy has none")
+        batch, buffer = self.optimisation.batch_size, self.replay.buffer_size
+        if batch > buffer:
+            raise ValueError(f"batch_size ({batch}) must not exceed buffer_size ({buffer})")
         return self
 
     def exploration_horizon(self, total_steps: int) -> int:
         """Length of the exploration decay in env steps, for a first `learn(total_steps)`."""
-        if self.exploration_steps is not None:
-            return self.exploration_steps
-        return max(1, round(self.exploration_fraction * total_steps))
+        return self.exploration.horizon(total_steps)
+
+    def replace(self, **values: Any) -> DQNConfig:
+        """A copy with ``values`` (flat, dotted or grouped keys) replaced, validated again.
+
+        ``model_copy(update=...)`` would neither validate nor know the flat keys: use this.
+        """
+        return load_config(self, **values)
+
+
+def saved_config(values: Mapping[str, Any]) -> DQNConfig:
+    """The config a run or checkpoint saved (``meta.json``, ``run.json``), in any spelling;
+    options removed since are dropped."""
+    return DQNConfig.model_validate(values, context=SAVED_CONTEXT)
 
 
 # --------------------------------------------------------------------------- presets
@@ -297,7 +509,7 @@ def _parse_preset(name: str, table: Any, fail: Callable[[str], ConfigError]) -> 
         config = DQNConfig.model_validate(values)
     except ValidationError as error:
         # _readable names each field: "preset 'x': invalid DQN config: learning_rate: ..."
-        raise fail(f"{where}: {_readable(error)}") from None
+        raise fail(f"{where}: {_readable(error, values)}") from None
     return Preset(name, config, env_id, MappingProxyType(dict(overrides)))
 
 
@@ -352,27 +564,35 @@ def load_config(source: ConfigSource, /, **overrides: Any) -> DQNConfig:
     """Build a `DQNConfig` from a JSON/TOML file, a mapping or a config, plus overrides.
 
     A mapping (or file) may name a `"preset"` to start from; its other keys replace the
-    preset's values, and `overrides` replace those. Raises `ConfigError` naming each unknown
-    or out-of-range field.
+    preset's values, and `overrides` replace those (field by field within a group; flat,
+    dotted and grouped keys alike). Raises `ConfigError` naming each unknown or out-of-range
+    field, a field given twice in one layer, and a removed option.
     """
+    layers: list[Mapping[str, Any]] = []
     if isinstance(source, DQNConfig):
-        values: dict[str, Any] = source.model_dump()
-    elif isinstance(source, Mapping):
-        values = dict(source)
+        layers.append(source.model_dump())
+        given: dict[str, Any] = {}
     else:
-        values = read_config_file(Path(source))
-    preset = values.pop("preset", None)
-    if preset is not None:
-        values = {**get_preset(str(preset)).model_dump(), **values}
-    values.update(overrides)
+        values = dict(source) if isinstance(source, Mapping) else read_config_file(Path(source))
+        preset = values.pop("preset", None)
+        if preset is not None:
+            layers.append(get_preset(str(preset)).model_dump())
+        layers.append(values)
+        given = values
+    layers.append(overrides)
     try:
-        return DQNConfig.model_validate(values)
+        return DQNConfig.model_validate(merge_values(*layers))
+    except ConfigKeyError as error:
+        raise ConfigError(f"invalid DQN config: {error.message}") from None
     except ValidationError as error:
-        raise ConfigError(_readable(error)) from None
+        raise ConfigError(_readable(error, {**given, **overrides})) from None
 
 
 def parse_assignments(assignments: list[str]) -> dict[str, Any]:
-    """`["lr=1e-3", "hidden_sizes=[64,64]"]` -> dict; values are JSON where they parse."""
+    """`["lr=1e-3", "replay.buffer_size=10"]` -> dict; values are JSON where they parse.
+
+    Keys stay as written (flat or dotted, e.g. `buffer_size` or `replay.buffer_size`); the
+    config's validation maps them onto its groups."""
     out: dict[str, Any] = {}
     for item in assignments:
         key, sep, raw = item.partition("=")
@@ -401,28 +621,48 @@ def read_config_file(path: Path) -> dict[str, Any]:
     return data
 
 
-def _readable(error: ValidationError) -> str:
-    """One line per problem, each starting with the dotted field name."""
-    known = list(DQNConfig.model_fields)
+def _readable(error: ValidationError, given: Mapping[str, Any] | None = None) -> str:
+    """One line per problem, each starting with the dotted field name (spelled as ``given``
+    spelled the key, when it has it: `learning_rate` for a flat key)."""
     lines = []
     for problem in error.errors():
-        loc = problem["loc"]
-        field = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in loc).replace(".[", "[")
+        loc = tuple(problem["loc"])
+        shown_loc = as_given(loc, given or {})
+        field = ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in shown_loc)
+        field = field.replace(".[", "[")
         if problem["type"] == "extra_forbidden":
-            close = difflib.get_close_matches(str(loc[-1]), known, n=1) if len(loc) == 1 else []
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            lines.append(f"{field}: unknown field{hint}")
+            lines.append(f"{field}: unknown field{_hint(loc)}")
+        elif problem["type"] == "config_key":
+            lines.append(problem["msg"])
         else:
-            given = problem.get("input")
-            shown = "" if isinstance(given, dict) else f" (got {given!r})"
+            given_value = problem.get("input")
+            shown = "" if isinstance(given_value, dict) else f" (got {given_value!r})"
             lines.append(f"{field or 'config'}: {problem['msg']}{shown}")
     return "invalid DQN config: " + "; ".join(lines)
 
 
+def _hint(loc: tuple[str | int, ...]) -> str:
+    """The " (did you mean 'x'?)" of an unknown key, from the keys its place takes."""
+    name = str(loc[-1])
+    if len(loc) == 1:
+        known = [*FLAT_KEYS, *GROUPS, *TOP_LEVEL]
+    elif len(loc) == 2 and loc[0] in GROUPS:
+        group = str(loc[0])
+        if name in FLAT_KEYS and FLAT_KEYS[name][0] != group:  # in another group
+            return f" (it belongs to another group: {'.'.join(FLAT_KEYS[name])!r})"
+        known = [f"{group}.{field}" for field in GROUPS[group].model_fields]
+        name = f"{group}.{name}"
+    else:
+        return ""
+    close = difflib.get_close_matches(name, known, n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 def bf16_enabled(config: DQNConfig) -> bool:
-    """Whether `config.bf16` turns bfloat16 on here ("auto": when the CPU has native bf16)."""
-    if config.bf16 != "auto":
-        return bool(config.bf16)
+    """Whether `config.network.bf16` turns bfloat16 on here ("auto": when the CPU has native
+    bf16)."""
+    if config.network.bf16 != "auto":
+        return bool(config.network.bf16)
     import torch
 
     return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())

@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from hybrid_agent.contracts import LookaheadStats, RewardSpec, Strategy
+from hybrid_agent.contracts import RewardSpec, Strategy
 from hybrid_agent.contracts.checkpoint import (
     CHECKPOINTS_DIR,
     MODEL_FILE,
@@ -34,7 +34,6 @@ from hybrid_agent.contracts.checkpoint import (
     step_dir_name,
 )
 from hybrid_agent.envs import action_names, make_env
-from hybrid_agent.envs.lookahead import ActionCheck
 from hybrid_agent.executor.checkpoint import (
     CheckpointError,
     PathLike,
@@ -116,11 +115,11 @@ class DQN:
             target=build_q_network(config, obs_shape, int(self.env.action_space.n)),
         )
         self.replay: Replay = make_replay(
-            capacity=config.buffer_size,
+            capacity=config.replay.buffer_size,
             obs_shape=obs_shape,
             obs_dtype=np.dtype(space.dtype),
-            n_step=config.n_step,
-            gamma=config.gamma,
+            n_step=config.replay.n_step,
+            gamma=config.optimisation.gamma,
             seed=int(replay_seed),
         )
         self.executor = Executor(
@@ -138,9 +137,6 @@ class DQN:
         self.guided_by: str | None = None
         self.last_eval_returns: list[float] | None = None
         self._obs: np.ndarray | None = None
-        self._check: ActionCheck | None = None  # train_lookahead's copy of the game
-        self.copy_transitions = 0  # train_lookahead_losses: the copy's steps stored
-        self._check_env: gym.Env[Any, Any] | None = None
         self._episode = [0.0, 0.0, 0]  # raw return, shaped return, length of the running one
         self._recent: deque[tuple[float, float, int]] = deque(maxlen=_RECENT_EPISODES)
         self._recent_means: tuple[float, ...] = ()  # raw return, shaped return, length
@@ -171,14 +167,14 @@ class DQN:
         """
         if total_steps < 0:
             raise ValueError(f"total_steps: must be >= 0, got {total_steps}")
-        if strategist is not None and self.config.guide_margin > 0 and total_steps > 0:
+        if strategist is not None and self.config.optimisation.guide_margin > 0 and total_steps > 0:
             self.guided_by = strategist.planner_name
         if total_steps > 0:
             self._warn_about_idle_options(strategist)
         if self.exploration_steps is None:
             self.exploration_steps = self.config.exploration_horizon(total_steps)
         exploration = self._exploration()
-        cfg = self.config
+        cfg = self.config.schedule
         start_step, start_time = self.num_timesteps, time.perf_counter()
         end = self.num_timesteps + total_steps
         bar = ProgressLine(end) if progress_bar else None
@@ -215,7 +211,7 @@ class DQN:
         episode = self._episode
         guide = -1
         if strategist is None:
-            action = self.executor.select(obs, epsilon=epsilon, temperature=temperature)
+            action, _ = self.executor.select(obs, epsilon=epsilon, temperature=temperature)
         else:
             strategy = strategist.before_step(self.env, obs, int(episode[2]))
             features = strategist.step_features()
@@ -223,20 +219,13 @@ class DQN:
                 obs, strategy, explore=epsilon, temperature=temperature, features=features
             )
             action, guide = result.action, result.guide
-            if self.config.train_lookahead and strategy is not None and strategy.lookahead:
-                check = self._action_check()
-                looked = check.apply(action, strategy.lookahead, features) if check else action
-                if looked != action:  # the copy's save is taught as a rule's action would be
-                    action = guide = looked
         next_obs, reward, terminated, truncated, info = self.env.step(action)
-        cfg = self.config
+        cfg = self.config.optimisation
         stored = training_reward(float(reward), clip=cfg.reward_clip, scale=cfg.reward_scale)
         # A lost life may end the bootstrap (the replay then opens a new episode at next_obs)
         # while the env plays on; the episode counters below follow the real episode.
         ends = terminated or (cfg.terminal_on_life_loss and bool(info.get("life_lost", False)))
         self.replay.add(obs, action, stored, next_obs, ends, truncated and not ends, guide=guide)
-        if self._check is not None and cfg.train_lookahead_losses:
-            self._store_copy_losses(obs)
         self.num_timesteps += 1
         if strategist is not None:
             strategist.after_step(float(reward), info, action)
@@ -253,76 +242,35 @@ class DQN:
                 strategist.episode_start(self.env, next_obs, start_info)
         self._obs = next_obs
 
-    def _store_copy_losses(self, obs: np.ndarray) -> None:
-        """The copy's tries that lost a life at this step, as episodes of their own in the
-        replay (each opens a new one there, and the real game's next step opens another)."""
-        cfg = self.config
-        assert self._check is not None
-        losses = self._check.take_losses(obs)
-        if self.reward_spec is not None:  # the copy's rewards are unshaped: keep them out
-            return
-        for steps in losses:
-            for step in steps:
-                reward = training_reward(step.reward, clip=cfg.reward_clip, scale=cfg.reward_scale)
-                ends = step.life_lost and cfg.terminal_on_life_loss
-                cut = step is steps[-1] and not ends  # the try goes on beyond what was played
-                self.replay.add(step.obs, step.action, reward, step.next_obs, ends, cut)
-                self.copy_transitions += 1
-
-    def _action_check(self) -> ActionCheck | None:
-        """The copy of the training env's game (remade when a stage replaces the env; None when
-        it cannot be copied). Its counts run over the whole run: ``lookahead_stats``."""
-        if self._check_env is not self.env:
-            stats = self._check.stats if self._check is not None else None
-            self._check = ActionCheck.of(
-                self.env, self.action_names, record_losses=self.config.train_lookahead_losses
-            )
-            if self._check is not None and stats is not None:
-                self._check.stats = stats
-            self._check_env = self.env
-        return self._check
-
     def _warn_about_idle_options(self, strategist: Strategist | None) -> None:
         # Nothing in a run would show that an option learned nothing: say so once, up front.
-        cfg, idle, why = self.config, [], ""
-        if strategist is None:
-            if cfg.guide_margin > 0:
-                idle.append(f"guide_margin={cfg.guide_margin} (no rule actions to learn from)")
-            if cfg.train_lookahead:
-                idle.append("train_lookahead (no strategies to look ahead with)")
-            why = "learn() has no strategist: give it one, or a job a `strategy`"
-        elif cfg.train_lookahead and self._action_check() is None:
-            idle.append("train_lookahead")
-            why = f"{self.env_id} is not an ALE game, so there is no copy to try actions on"
-        elif cfg.train_lookahead_losses and self.reward_spec is not None:
-            idle.append("train_lookahead_losses")
-            why = "this run's rewards are shaped, and the copy's are not"
-        if idle:
-            message = f"{' and '.join(idle)} will do nothing: {why}"
+        margin = self.config.optimisation.guide_margin
+        if strategist is None and margin > 0:
+            message = (
+                f"guide_margin={margin} (no rule actions to learn from) will do nothing: "
+                "learn() has no strategist: give it one, or a job a `strategy`"
+            )
             warnings.warn(message, UserWarning, stacklevel=3)
 
-    @property
-    def lookahead_stats(self) -> LookaheadStats | None:
-        """What ``train_lookahead`` did in this process's training so far (None: nothing)."""
-        return self._check.stats if self._check is not None else None
-
     def _train_round(self) -> None:
-        for _ in range(self.config.gradient_steps):
-            self._stats.add(*self.update.step(self.replay.sample(self.config.batch_size)))
-        block = self.num_timesteps // self.config.target_update_interval
+        schedule = self.config.schedule
+        batch_size = self.config.optimisation.batch_size
+        for _ in range(schedule.gradient_steps):
+            self._stats.add(*self.update.step(self.replay.sample(batch_size)))
+        block = self.num_timesteps // schedule.target_update_interval
         if block != self._target_block:
             self.update.update_target()
             self._target_block = block
 
     def _exploration(self) -> Exploration:
-        cfg = self.config
+        cfg = self.config.exploration
         assert self.exploration_steps is not None
-        if cfg.exploration == "epsilon":
+        if cfg.kind == "epsilon":
             start, end = cfg.exploration_initial_eps, cfg.exploration_final_eps
         else:
             start, end = cfg.boltzmann_initial_tau, cfg.boltzmann_final_tau
         schedule = LinearSchedule(start, end, max(self.exploration_steps, 1))
-        return Exploration(cfg.exploration, schedule, self.epsilon_floor)
+        return Exploration(cfg.kind, schedule, self.epsilon_floor)
 
     # -- curriculum stages ---------------------------------------------------------------------
 
@@ -397,11 +345,11 @@ class DQN:
     ) -> int:
         """The executor's action for `obs` (epsilon = the config's final epsilon if not
         deterministic)."""
-        explore = 0.0 if deterministic else self.config.exploration_final_eps
+        explore = 0.0 if deterministic else self.config.exploration.exploration_final_eps
         return self.executor.act(obs, strategy, explore=explore).action
 
     def _evaluate_and_log(self) -> None:
-        results = self._evaluate(self.config.eval_episodes, None, None)
+        results = self._evaluate(self.config.schedule.eval_episodes, None, None)
         self.last_eval_returns = results.returns
         if self._logger is not None:
             self._logger.log(
@@ -435,14 +383,6 @@ class DQN:
                 "rollout/ep_shaped_rew_mean": self._recent_mean(1),
                 "rollout/ep_len_mean": self._recent_mean(2),
                 "rollout/exploration_rate": epsilon,
-                **(
-                    {
-                        "rollout/lookahead_replaced": self._check.stats.replaced,
-                        "rollout/copy_transitions": self.copy_transitions,
-                    }
-                    if self._check is not None
-                    else {}
-                ),
                 **self._last_stats,
                 "train/n_updates": self.update.n_updates,
                 "time/fps": sps,
@@ -515,7 +455,7 @@ class DQN:
             acting_rng=self.executor.rng_state,
         )
         write_json(directory / STATE_META_FILE, state.model_dump(mode="json"))
-        if self.config.checkpoint_replay:
+        if self.config.replay.checkpoint_replay:
             self.replay.save(directory / REPLAY_FILE)
 
     @classmethod

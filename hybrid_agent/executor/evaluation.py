@@ -28,9 +28,10 @@ class EpisodeResults:
 
 
 def eval_epsilon(config: DQNConfig, env_id: str) -> float:
-    """The config's `eval_epsilon`, or the usual default: 0.05 on Atari, greedy elsewhere."""
-    if config.eval_epsilon is not None:
-        return config.eval_epsilon
+    """The config's `schedule.eval_epsilon`, or the usual default: 0.05 on Atari, greedy
+    elsewhere."""
+    if config.schedule.eval_epsilon is not None:
+        return config.schedule.eval_epsilon
     return 0.05 if env_family(env_id) == "atari" else 0.0
 
 

@@ -112,9 +112,9 @@ def build_q_network(
     return QNetwork(
         obs_shape=obs_shape,
         n_actions=n_actions,
-        kind=config.network,
-        hidden_sizes=config.hidden_sizes,
-        dueling=config.dueling,
+        kind=config.network.kind,
+        hidden_sizes=config.network.hidden_sizes,
+        dueling=config.network.dueling,
         bf16=speed and bf16_enabled(config),
-        channels_last=speed and config.channels_last,
+        channels_last=speed and config.network.channels_last,
     )

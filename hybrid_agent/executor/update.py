@@ -66,11 +66,12 @@ class FusedRMSprop(torch.optim.Adam):
 def make_optimizer(config: DQNConfig, params: list[nn.Parameter]) -> torch.optim.Optimizer:
     # Fused kernels: one pass over all parameters. Small nets are dominated by per-tensor
     # dispatch (fused Adam is 4x faster on the CartPole MLP), big ones by memory traffic.
-    if config.optimizer == "rmsprop":
+    opt = config.optimisation
+    if opt.optimizer == "rmsprop":
         return FusedRMSprop(
-            params, lr=config.learning_rate, alpha=config.rmsprop_alpha, eps=config.optimizer_eps
+            params, lr=opt.learning_rate, alpha=opt.rmsprop_alpha, eps=opt.optimizer_eps
         )
-    return torch.optim.Adam(params, lr=config.learning_rate, eps=config.optimizer_eps, fused=True)
+    return torch.optim.Adam(params, lr=opt.learning_rate, eps=opt.optimizer_eps, fused=True)
 
 
 def guide_margin_loss(q: torch.Tensor, guides: torch.Tensor, margin: float) -> torch.Tensor | None:
@@ -96,9 +97,10 @@ class DQNUpdate:
         self.target.requires_grad_(False)
         self.params = [p for p in online.parameters() if p.requires_grad]
         self.optimizer = make_optimizer(config, self.params)
-        self.loss_fn = F.smooth_l1_loss if config.loss == "huber" else F.mse_loss
-        self.max_grad_norm = config.max_grad_norm or float("inf")
-        self.mixed_precision = bf16_enabled(config) and config.network == "nature_cnn"
+        self.opt = config.optimisation
+        self.loss_fn = F.smooth_l1_loss if self.opt.loss == "huber" else F.mse_loss
+        self.max_grad_norm = self.opt.max_grad_norm or float("inf")
+        self.mixed_precision = bf16_enabled(config) and config.network.kind == "nature_cnn"
         self.n_updates = 0
 
     def step(self, batch: ReplaySample) -> tuple[float, float, float]:
@@ -110,19 +112,19 @@ class DQNUpdate:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.mixed_precision):
             with torch.no_grad():
                 next_q_target = self.target(next_obs)
-                chooser = self.online(next_obs) if self.config.double_dqn else next_q_target
+                chooser = self.online(next_obs) if self.opt.double_dqn else next_q_target
                 next_actions = chooser.argmax(dim=1, keepdim=True)
                 next_q = next_q_target.gather(1, next_actions).squeeze(1)
             q_all = self.online(obs)
             q = q_all.gather(1, actions).squeeze(1)
         targets = self.targets(returns, discounts, next_q.float())
         loss = self.loss_fn(q.float(), targets)
-        if self.config.guide_margin > 0.0 and batch.guides is not None:
+        if self.opt.guide_margin > 0.0 and batch.guides is not None:
             guided = guide_margin_loss(
-                q_all.float(), torch.from_numpy(batch.guides), self.config.guide_margin
+                q_all.float(), torch.from_numpy(batch.guides), self.opt.guide_margin
             )
             if guided is not None:
-                loss = loss + self.config.guide_weight * guided
+                loss = loss + self.opt.guide_weight * guided
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grads = [p.grad for p in self.params if p.grad is not None]
@@ -139,15 +141,15 @@ class DQNUpdate:
     ) -> torch.Tensor:
         """n-step targets `R + gamma^n Q'`, or `h(R + gamma^n h^-1(Q'))` with value rescaling
         (the network's outputs then live in h-space; `discounts` is 0 after a termination)."""
-        if not self.config.value_rescale:
+        if not self.opt.value_rescale:
             return returns + discounts * next_q
-        eps = self.config.value_rescale_eps
+        eps = self.opt.value_rescale_eps
         return h(returns + discounts * h_inv(next_q, eps), eps)
 
     @torch.no_grad()
     def update_target(self) -> None:
         """`target = tau * online + (1 - tau) * target` (a plain copy for tau = 1)."""
-        tau = self.config.tau
+        tau = self.opt.tau
         for t, o in zip(self.target.parameters(), self.online.parameters(), strict=True):
             if tau == 1.0:
                 t.copy_(o)

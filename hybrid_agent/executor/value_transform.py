@@ -65,12 +65,13 @@ class ScoreUnits:
         was trained with, where a run or a checkpoint's metadata names one; else the config's)."""
         spec = reward_spec if reward_spec is not None else config.reward_spec
         shaped = spec is not None and (bool(spec.terms) or spec.clip is not None)
-        if config.reward_clip is not None or shaped:
+        opt = config.optimisation
+        if opt.reward_clip is not None or shaped:
             return None
         return cls(
-            gamma=config.gamma,
-            reward_scale=config.reward_scale,
-            rescale_eps=config.value_rescale_eps if config.value_rescale else None,
+            gamma=opt.gamma,
+            reward_scale=opt.reward_scale,
+            rescale_eps=opt.value_rescale_eps if opt.value_rescale else None,
         )
 
     def __call__(self, q: np.ndarray) -> np.ndarray:

@@ -38,7 +38,8 @@ PresetName = Literal["cartpole", "videopinball", "videopinball_seed"]  # = PRESE
 class EvalSchedule(BaseModel):
     """When and how the job measures its executor (the measurements advance rules read).
 
-    Null fields take the executor config's ``eval_every`` / ``eval_episodes`` / ``eval_epsilon``.
+    Null fields take the executor config's ``schedule.eval_every`` / ``eval_episodes`` /
+    ``eval_epsilon``.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -61,7 +62,10 @@ class JobSpec(BaseModel):
         None, description="Executor preset; null = `videopinball` for Atari, else `cartpole`."
     )
     config: dict[str, Any] = Field(
-        default_factory=dict, description="DQNConfig fields that override the preset's."
+        default_factory=dict,
+        description="DQNConfig fields that override the preset's, field by field: grouped "
+        '(`{"replay": {"buffer_size": 50000}}`), dotted (`"replay.buffer_size"`) or flat '
+        '(`"buffer_size"`, as before the groups) keys.',
     )
     reward: RewardSpec | Literal["planner"] | None = Field(
         None, description="Reward shaping; `planner` asks the planner; null = the preset's."
@@ -142,12 +146,11 @@ class JobSpec(BaseModel):
 
     def dqn_config(self) -> DQNConfig:
         """The preset's config with ``config`` applied (already validated)."""
-        base = _preset(self.effective_preset)
-        return type(base).model_validate({**base.model_dump(), **self.config})
+        return _with_overrides(_preset(self.effective_preset), self.config)
 
     def schedule(self) -> Schedule:
         """Eval and checkpoint cadence with the config's values filling the gaps."""
-        config = self.dqn_config()
+        config = self.dqn_config().schedule
         every = self.eval.every_steps or config.eval_every or DEFAULT_EVAL_EVERY
         return Schedule(
             eval_every=every,
@@ -184,6 +187,13 @@ def _preset(name: str) -> DQNConfig:
     return get_preset(name)
 
 
+def _with_overrides(base: DQNConfig, overrides: dict[str, Any]) -> DQNConfig:
+    """``base`` with ``overrides`` (any spelling) replacing its fields, validated."""
+    from hybrid_agent.executor.config import merge_values
+
+    return type(base).model_validate(merge_values(base.model_dump(), overrides))
+
+
 def _error(loc: tuple[str | int, ...], msg: str, value: Any) -> InitErrorDetails:
     # The message goes in as context, never as the template, so braces in it stay text.
     error = PydanticCustomError("job_spec", "{msg}", {"msg": msg})
@@ -191,12 +201,18 @@ def _error(loc: tuple[str | int, ...], msg: str, value: Any) -> InitErrorDetails
 
 
 def _config_errors(spec: JobSpec) -> list[InitErrorDetails]:
-    base = _preset(spec.effective_preset)
+    from hybrid_agent.executor.config import ConfigKeyError, as_given
+
     try:
-        type(base).model_validate({**base.model_dump(), **spec.config})
+        _with_overrides(_preset(spec.effective_preset), spec.config)
+    except ConfigKeyError as e:  # a field given twice, or a removed option
+        return [_error(("config", e.key), e.message, spec.config.get(e.key))]
     except ValidationError as e:
+        # Each loc as the job spelled its key: `config.learning_rate` for a flat key.
         return [
-            _error(("config", *err["loc"]), err["msg"], err.get("input"))
+            _error(
+                ("config", *as_given(tuple(err["loc"]), spec.config)), err["msg"], err.get("input")
+            )
             for err in e.errors(include_url=False)
         ]
     return []
@@ -249,28 +265,8 @@ def describe(problems: list[Problem]) -> str:
     return "; ".join(f"{'.'.join(map(str, loc))}: {msg}" for loc, msg in problems)
 
 
-def _lookahead_problems(spec: JobSpec) -> list[Problem]:
-    """``train_lookahead`` needs what it acts through: a planner's strategies and an Atari game
-    (the copy clones an ALE); without them it would silently do nothing."""
-    try:
-        config = spec.dqn_config()
-    except ValidationError:  # reported by _config_errors
-        return []
-    if not config.train_lookahead:
-        return []
-    loc: tuple[str | int, ...] = ("config", "train_lookahead")
-    if task_for(spec.env_id).family != "atari":
-        return [(loc, f"needs an Atari game to copy; {spec.env_id} is not one")]
-    if spec.strategy is None:
-        return [
-            (loc, 'needs a planner\'s strategies in training: set strategy, e.g. {"kind": "rules"}')
-        ]
-    return []
-
-
 def _problems(spec: JobSpec) -> list[Problem]:
     problems = reward_problems(("reward",), spec.reward, spec.env_id)
-    problems += _lookahead_problems(spec)
     if spec.kind == "train" and spec.curriculum is not None:
         problems.append((("curriculum",), "only jobs of kind 'curriculum' take one"))
     elif isinstance(spec.curriculum, Curriculum):

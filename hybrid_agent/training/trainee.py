@@ -27,7 +27,7 @@ class DQNTrainee:
 
     @classmethod
     def create(cls, spec: JobSpec, *, run_dir: Path) -> DQNTrainee:
-        config = spec.dqn_config().model_copy(update={"eval_every": 0, "checkpoint_every": 0})
+        config = spec.dqn_config().replace(eval_every=0, checkpoint_every=0)
         dqn = DQN(config=config, env_id=spec.env_id, seed=spec.seed, run_dir=run_dir)
         dqn.exploration_steps = config.exploration_horizon(spec.total_steps)
         return cls(dqn)

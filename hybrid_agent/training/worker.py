@@ -191,7 +191,11 @@ def _runner(
             record=trainee.record_episodes,
             on_call=sink.planner_call,
             seed=spec.seed,
-            min_epsilon=config.exploration_final_eps if config.exploration == "epsilon" else 0.0,
+            min_epsilon=(
+                config.exploration.exploration_final_eps
+                if config.exploration.kind == "epsilon"
+                else 0.0
+            ),
         )
     schedule = spec.schedule()
     return CurriculumRunner(
