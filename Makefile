@@ -27,6 +27,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy hybrid_agent api
+	$(VENV)/bin/lint-imports --no-cache --no-logo
 
 # The HTML-report and console tests render in headless Chromium (Debian's package): installed
 # when missing and we are root; otherwise nothing (those tests skip, saying how to install it).

@@ -10,7 +10,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
-from hybrid_agent.contracts import LookaheadStats, Name, PlannerCall, PlannerOptions, Strategy
+from hybrid_agent.contracts import (
+    LookaheadOutcome,
+    LookaheadStats,
+    Name,
+    PlannerCall,
+    PlannerOptions,
+    Strategy,
+)
 from hybrid_agent.store.models_registry import MODEL_NAME
 from hybrid_agent.store.rows import EpisodeRow, ModelRow
 
@@ -318,6 +325,10 @@ class ActRequest(_Request):
 class Decision(BaseModel):
     action: int
     action_name: str
+    executor_action: int = Field(
+        description="The executor's own choice under the strategy; differs from `action` when "
+        "the strategy's lookahead replaced it."
+    )
     q_values: list[float] = Field(description="Raw Q-values of the acting network.")
     skill: str
     epsilon: float
@@ -325,6 +336,11 @@ class Decision(BaseModel):
     step: int
     strategy: Strategy | None = Field(description="The strategy in force for this action.")
     strategy_source: str | None
+    lookahead: LookaheadOutcome = Field(
+        description="What the strategy's lookahead did: `off` (none in force), `not_due` (its "
+        "conditions were false), `no_copy` (no copy of the game here: a client-side env), "
+        "`kept`, `replaced` or `hopeless` (no plan kept every life) after trying the copy."
+    )
 
 
 class StepRequest(_Request):

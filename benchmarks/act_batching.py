@@ -98,7 +98,7 @@ def run_clients(
 
 def measure(args: argparse.Namespace, net: str, n_clients: int) -> dict[str, Any]:
     from hybrid_agent.executor import Executor, build_q_network, get_preset
-    from hybrid_agent.executor.batching import ActBatcher
+    from hybrid_agent.serving.batching import ActBatcher
 
     preset, shape, n_actions, dtype = NETS[net]
     rng = np.random.default_rng(args.seed)
@@ -128,7 +128,10 @@ def measure(args: argparse.Namespace, net: str, n_clients: int) -> dict[str, Any
     )
 
     def batched(k: int, obs: np.ndarray) -> None:
-        batcher.submit(executors[k], obs).result()
+        prepared = executors[k].prepare(obs)
+        batcher.submit(
+            executors[k], prepared.network, prepared.obs, lambda q: executors[k].decide(prepared, q)
+        ).result()
 
     try:
         for side, one in (("unbatched", unbatched), ("batched", batched)):

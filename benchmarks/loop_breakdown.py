@@ -86,10 +86,10 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     log(f"[loop_breakdown] {args.steps} env steps ...")
     env_ms = _ms(args.steps, env_step)
     observations = [t[0] for t in transitions]
-    act_ms = _ms(len(observations), lambda i: dqn.executor.select(observations[i], epsilon=0.0))
+    act_ms = _ms(len(observations), lambda i: dqn.executor.select(observations[i], epsilon=0.0)[0])
     replay = dqn.replay
     add_ms = _ms(len(transitions), lambda i: replay.add(*transitions[i]))
-    batch = config.batch_size
+    batch = config.optimisation.batch_size
     samples: list[Any] = []
     sample_ms = _ms(args.updates, lambda _: samples.append(replay.sample(batch)))
     dqn.update.step(samples[0])  # the first update sets up kernels: not timed
@@ -99,8 +99,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "env_step_ms": env_ms,
         "act_ms": act_ms,
         "replay_add_ms": add_ms,
-        "sample_ms": sample_ms * config.gradient_steps / config.train_freq,
-        "update_ms": update_ms * config.gradient_steps / config.train_freq,
+        "sample_ms": sample_ms * config.schedule.gradient_steps / config.schedule.train_freq,
+        "update_ms": update_ms * config.schedule.gradient_steps / config.schedule.train_freq,
     }
     total = sum(per_env_step.values())
     return {
@@ -109,8 +109,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "replay_add_ms": add_ms,
         "sample_ms": sample_ms,
         "update_ms": update_ms,
-        "train_freq": config.train_freq,
-        "gradient_steps": config.gradient_steps,
+        "train_freq": config.schedule.train_freq,
+        "gradient_steps": config.schedule.gradient_steps,
         "batch_size": batch,
         "shares": {k: v / total for k, v in per_env_step.items()},
         "bound_sps": 1000.0 / total,

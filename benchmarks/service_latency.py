@@ -18,7 +18,7 @@ the same preset otherwise.
 
 ``--batching on off`` (the default) runs every case against two servers one after the other:
 one with the act batcher (the default settings: acts of different sessions of one CNN model
-that arrive together share one forward, ``hybrid_agent/executor/batching.py``) and one without
+that arrive together share one forward, ``hybrid_agent/serving/batching.py``) and one without
 it (``HYBRID_AGENT_ACT_BATCH_MAX=1``: one forward per request on the event loop, as before the
 batcher), and prints each batched case's req/s and p99 as a ratio of the unbatched one.
 ``--batching always`` adds a server whose batcher takes every act, a lone session's too

@@ -1,9 +1,11 @@
 """The hierarchical loop: the executor acts on every step, the planner is asked every N steps.
 
 :meth:`HybridAgent.run_episode` plays one episode of an env and returns its
-:class:`~hybrid_agent.contracts.EpisodeRecord`. When the planner is asked, how answers take
-effect and what the planner is told is :class:`~hybrid_agent.planning.PlanningLoop`'s, which
-the service's sessions and the training strategist drive too (:meth:`HybridAgent.loop`).
+:class:`~hybrid_agent.contracts.EpisodeRecord`. Each step is decided by the agent step
+(:class:`~hybrid_agent.executor.step.AgentStep`, :meth:`HybridAgent.step`) over a
+:class:`~hybrid_agent.planning.PlanningLoop` (:meth:`HybridAgent.loop`): when the planner is
+asked, how answers take effect and what it is told is the loop's. The service's sessions and
+training build theirs the same way.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ import numpy as np
 
 from hybrid_agent.contracts import STEP_ARRAYS, Cadence, EpisodeRecord, Planner, PlannerCall
 from hybrid_agent.envs import Describer, describer_for
-from hybrid_agent.envs.lookahead import ActionCheck
 from hybrid_agent.executor.executor import Executor
+from hybrid_agent.executor.step import AgentStep
 from hybrid_agent.planning import Measure, PlanningLoop
 
 NO_PLANNER = "none"  # the planner name recorded when the executor acts alone
@@ -100,9 +102,7 @@ class HybridAgent:
     under (a checkpoint's ``guided_by``); the planner is told in every request's context. A
     training run leaves it None: while the executor learns, the rules must teach at full
     strength. ``lookahead=False`` ignores the strategies' ``lookahead`` (the executor's action
-    is never tried on a copy of the game). ``lookahead_values=True`` lets the executor's values
-    (where they are in game score) choose among the plans that keep every life (see
-    :mod:`hybrid_agent.envs.lookahead`).
+    is never tried on a copy of the game).
     """
 
     def __init__(
@@ -118,7 +118,6 @@ class HybridAgent:
         on_call: Callable[[PlannerCall], None] | None = None,
         executor_guided_by: str | None = None,
         lookahead: bool = True,
-        lookahead_values: bool = False,
     ) -> None:
         self.executor = executor
         self.env_id = env_id
@@ -130,7 +129,6 @@ class HybridAgent:
         self.on_call = on_call
         self.executor_guided_by = executor_guided_by
         self.lookahead = lookahead
-        self.lookahead_values = lookahead_values
 
     @property
     def action_names(self) -> list[str]:
@@ -153,12 +151,10 @@ class HybridAgent:
             executor_guided_by=self.executor_guided_by,
         )
 
-    def _check(self, env: gym.Env[Any, Any]) -> ActionCheck | None:
-        units = self.executor.score_units if self.lookahead_values else None
-        if units is None:
-            return ActionCheck.of(env, self.action_names)
-        return ActionCheck.of(
-            env, self.action_names, values=self.executor.state_values, gamma=units.gamma
+    def step(self, loop: PlanningLoop | None) -> AgentStep:
+        """The agent step of this agent's executor over ``loop`` (None: the executor alone)."""
+        return AgentStep(
+            executor=self.executor, plan=loop, explore=self.explore, lookahead=self.lookahead
         )
 
     def run_episode(
@@ -179,11 +175,11 @@ class HybridAgent:
         when it returns True the episode is abandoned with :class:`EpisodeCancelled`.
         """
         loop = self.loop()  # features every step: the record keeps them
+        step = self.step(loop)
         log = _StepLog(self.describer.feature_names)
         frames = _Frames() if record_frames else None
-        check = self._check(env) if self.lookahead else None
         obs, info = env.reset(seed=seed)
-        loop.begin(info, env=env, obs=obs)
+        step.begin(env=env, obs=obs, info=info)
         if frames is not None:
             frames.add(env.render())
         terminated = truncated = False
@@ -194,29 +190,25 @@ class HybridAgent:
                     break
                 if should_stop is not None and should_stop():
                     raise EpisodeCancelled(f"stopped at step {loop.step}")
-                planned = loop.before_step()
-                result = self.executor.act(
-                    obs, planned.strategy, explore=self.explore, features=planned.features
-                )
-                action = result.action
-                if check is not None and planned.strategy is not None:
-                    action = check.apply(action, planned.strategy.lookahead, planned.features)
+                decision = step.decide(obs)
+                action = decision.action
                 hashed = obs_hash(obs)
                 obs, reward, terminated, truncated, info = env.step(action)
-                raw = loop.after_step(action, float(reward), info, obs=obs)
+                raw = step.after_step(action, float(reward), info, obs=obs)
+                assert decision.q_values is not None  # this step always runs the forward
                 log.add(
-                    action=int(action),
+                    action=action,
                     reward=raw,
                     shaped=float(reward),
                     lives=loop.lives if loop.lives is not None else -1,
-                    q=np.asarray(result.q_values),
+                    q=decision.q_values,
                     obs_hash_value=hashed,
                     features=loop.features(),
                 )
                 if frames is not None:
                     frames.add(env.render())
         finally:
-            loop.finish()
+            step.finish()
         steps, feats = log.arrays()
         return EpisodeRecord(
             env_id=self.env_id,
@@ -232,5 +224,5 @@ class HybridAgent:
             planner_calls=loop.calls,
             frames=frames.frames if frames is not None else None,
             untrained_executor=untrained,
-            lookahead=check.reset_stats() if check is not None else None,
+            lookahead=step.lookahead_stats(),
         )

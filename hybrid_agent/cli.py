@@ -18,10 +18,10 @@ from collections.abc import Mapping, Sequence
 from hybrid_agent import __version__
 
 COMMANDS = {
-    "train": "hybrid_agent.training.train_command",
-    "play": "hybrid_agent.training.play_command",
-    "analyze": "hybrid_agent.analysis.analyze_command",
-    "planner": "hybrid_agent.planner.check_command",
+    "train": "hybrid_agent.commands.train",
+    "play": "hybrid_agent.commands.play",
+    "analyze": "hybrid_agent.commands.analyze",
+    "planner": "hybrid_agent.commands.planner",
 }
 
 

@@ -162,7 +162,7 @@ class Settings(BaseSettings):
         64, ge=1, le=10_000, description="Job event streams (SSE) open at once; then 429."
     )
     torch_threads: int | None = Field(None, ge=1, le=256, description="torch intra-op threads.")
-    # Dynamic batching of session act requests (hybrid_agent/executor/batching.py): a forward
+    # Dynamic batching of session act requests (hybrid_agent/serving/batching.py): a forward
     # of the Nature CNN at batch 32 costs far less than 32 forwards of one, while a lone client
     # never waits (the window is only spent waiting for clients just answered) and skips the
     # hand-off to the batcher's thread altogether.

@@ -1,14 +1,15 @@
 """One run of planning, driven step by step: :class:`PlanningLoop`.
 
-Every caller that puts a planner over an executor drives this one class:
-:meth:`HybridAgent.run_episode <hybrid_agent.agent.HybridAgent.run_episode>`, the service's
-stepping sessions (client- and server-side env) and the training strategist. Per step::
+It is the agent step's planning (``hybrid_agent/executor/step.py``: ``AgentStep`` drives it
+through the ``StepPlan`` Protocol), so every loop that puts a planner over an executor drives
+this one class: episodes, the service's sessions and training. Per step, as the agent step
+calls it::
 
     loop.begin(info, env=env, obs=obs)          # an episode starts
-    step = loop.before_step()                   # strategy in force, features for its rules
-    result = executor.act(obs, step.strategy, features=step.features)
-    obs, reward, terminated, truncated, info = env.step(result.action)
-    loop.after_step(result.action, reward, info, obs=obs)
+    planned = loop.before_step()                # strategy in force, features for its rules
+    ...                                         # the executor decides under planned.strategy
+    obs, reward, terminated, truncated, info = env.step(action)
+    loop.after_step(action, reward, info, obs=obs)
     loop.finish()                               # the episode is over
 
 A client-side env has no ``env.step`` here: its caller reports what followed with
@@ -50,6 +51,7 @@ import numpy as np
 from hybrid_agent.contracts import (
     Cadence,
     Planned,
+    PlannedStep,
     Planner,
     PlannerCall,
     PlanningContext,
@@ -69,16 +71,6 @@ RECENT = 64  # rewards shown to the planner (actions: the last `every_n`, counte
 #   (training);
 # - never: the caller sends them with each observation (a client-side Atari env).
 Measure = Literal["every_step", "on_demand", "never"]
-
-
-@dataclass(slots=True)  # not frozen: built on every step, and frozen init costs 3x more
-class PlannedStep:
-    """What :meth:`PlanningLoop.before_step` decided for one step."""
-
-    step: int  # 0-based within the episode
-    strategy: Strategy | None  # in force for this step; None = the executor acts alone
-    source: str | None  # of the last strategy change: rules | llm | fallback:... | expired
-    features: Mapping[str, float] | None  # for its rules and lookahead; None when it has neither
 
 
 @dataclass
@@ -152,6 +144,7 @@ class PlanningLoop:
         # ended): recorded when they are done, or as abandoned at the end.
         self._abandoned: list[_Pending] = []
         self._pending: _Pending | None = None
+        self._recorded: PlannerCall | None = None  # the newest call recorded by before_step
         self._reset(0)
 
     # ------------------------------------------------------------------ the episode
@@ -195,6 +188,7 @@ class PlanningLoop:
         self.step += 1
         if self.planner is None:
             return PlannedStep(step, None, None, None)
+        self._recorded = None
         if self._pending is not None:
             self._collect(step)
         if self._abandoned:  # late answers are recorded as they arrive (a session never ends)
@@ -213,7 +207,7 @@ class PlanningLoop:
         # a lookahead's conditions read the features as rules do (a strategy may have only one)
         wanted = current is not None and (current.rules or current.lookahead is not None)
         features = self.features() if wanted else None
-        return PlannedStep(step, current, source, features)
+        return PlannedStep(step, current, source, features, self._recorded)
 
     def taken(self, action: int) -> None:
         """``action`` was taken at the step :meth:`before_step` answered."""
@@ -476,6 +470,7 @@ class PlanningLoop:
     def _record(self, call: PlannerCall, effective_step: int | None) -> None:
         call = call.model_copy(update={"effective_step": effective_step})
         self.calls.append(call)
+        self._recorded = call
         if self.on_call is not None:
             self.on_call(call)
         self._trim()

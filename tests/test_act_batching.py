@@ -17,13 +17,14 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from batched_acts import submit_act
 from pydantic import ValidationError
 from torch import nn
 
 from hybrid_agent.config import Settings
 from hybrid_agent.contracts import Condition, Strategy, StrategyRule
 from hybrid_agent.executor import ActResult, Executor, build_q_network, get_preset
-from hybrid_agent.executor.batching import (
+from hybrid_agent.serving.batching import (
     MAX_ALONE_S,
     MAX_BATCH_LIMIT,
     MAX_WINDOW_S,
@@ -161,7 +162,8 @@ def act(executor: Executor, call: Call) -> ActResult:
 
 
 def submit(batcher: ActBatcher, executor: Executor, call: Call) -> Future[ActResult]:
-    return batcher.submit(
+    return submit_act(
+        batcher,
         executor,
         call.obs,
         call.strategy,
@@ -280,7 +282,7 @@ def test_requests_group_by_network_and_shape_oldest_first_up_to_max_batch() -> N
                     networks={"default": a if tag == "a" else b}, action_names=names(3)
                 )
                 obs = np.full(5 if tag == "b5" else 3, k, dtype=np.float32)
-                futures.append(batcher.submit(executor, obs))
+                futures.append(submit_act(batcher, executor, obs))
         for f in futures:
             f.result(WAIT)
     assert a.sizes == [4, 2]  # the oldest four "a", then the two left
@@ -302,7 +304,7 @@ def test_many_threads_each_get_their_own_answer() -> None:
             out = []
             for _ in range(per_thread):
                 obs = rng.standard_normal(8).astype(np.float32)
-                out.append((obs, batcher.submit(executor, obs).result(WAIT)))
+                out.append((obs, submit_act(batcher, executor, obs).result(WAIT)))
             answers[k] = out
 
         threads = [threading.Thread(target=client, args=(k,)) for k in range(n_threads)]
@@ -329,7 +331,7 @@ def test_many_asyncio_tasks_each_get_their_own_answer_off_the_event_loop() -> No
             out = []
             for _ in range(per_task):
                 obs = rng.standard_normal(8).astype(np.float32)
-                out.append((obs, await batcher.act(executor, obs)))
+                out.append((obs, await asyncio.wrap_future(submit_act(batcher, executor, obs))))
             return out
 
         return await asyncio.gather(*(client(k) for k in range(n_tasks)))
@@ -376,12 +378,15 @@ def test_an_error_in_one_request_fails_only_that_request() -> None:
         with batcher.hold():
             futures = {}
             for i, (label, (kwargs, _, _)) in enumerate(bad.items()):
-                futures[f"good{i}"] = batcher.submit(
-                    Executor(networks={"default": network}, action_names=names(3)), good
+                futures[f"good{i}"] = submit_act(
+                    batcher, Executor(networks={"default": network}, action_names=names(3)), good
                 )
                 obs = kwargs.pop("obs", good)
-                futures[label] = batcher.submit(
-                    Executor(networks={"default": network}, action_names=names(3)), obs, **kwargs
+                futures[label] = submit_act(
+                    batcher,
+                    Executor(networks={"default": network}, action_names=names(3)),
+                    obs,
+                    **kwargs,
                 )
         for label, (_, error, message) in bad.items():
             with pytest.raises(error, match=message):
@@ -419,7 +424,9 @@ def test_a_forward_that_fails_on_one_row_fails_only_that_request() -> None:
     with ActBatcher(max_batch=64) as batcher:
         with batcher.hold():
             futures = [
-                batcher.submit(Executor(networks={"default": network}, action_names=names(3)), o)
+                submit_act(
+                    batcher, Executor(networks={"default": network}, action_names=names(3)), o
+                )
                 for o in observations
             ]
         with pytest.raises(RuntimeError, match="poisoned"):
@@ -435,12 +442,12 @@ def test_a_full_queue_raises_and_frees_up_once_served() -> None:
     obs = np.array([1.0, 0.0, 0.0], dtype=np.float32)
     with ActBatcher(max_queue=3) as batcher:
         with batcher.hold():
-            futures = [batcher.submit(executor, obs) for _ in range(3)]
+            futures = [submit_act(batcher, executor, obs) for _ in range(3)]
             assert batcher.queued == 3
             with pytest.raises(QueueFullError, match=r"queue full \(3 requests waiting"):
-                batcher.submit(executor, obs)
+                submit_act(batcher, executor, obs)
         assert [f.result(WAIT).action for f in futures] == [0, 0, 0]
-        assert batcher.submit(executor, obs).result(WAIT).action == 0
+        assert submit_act(batcher, executor, obs).result(WAIT).action == 0
 
 
 def test_a_cancelled_request_is_skipped_and_draws_nothing() -> None:
@@ -468,13 +475,13 @@ def test_close_fails_pending_requests_and_stops_the_worker() -> None:
     obs = np.ones(3, dtype=np.float32)
     batcher = ActBatcher(name="act-batcher-closing")
     with batcher.hold():
-        futures = [batcher.submit(executor, obs) for _ in range(4)]
+        futures = [submit_act(batcher, executor, obs) for _ in range(4)]
         batcher.close()
     for f in futures:
         with pytest.raises(BatcherClosedError, match="closed before this request was served"):
             f.result(WAIT)
     with pytest.raises(BatcherClosedError, match="closed"):
-        batcher.submit(executor, obs)
+        submit_act(batcher, executor, obs)
     batcher.close()  # idempotent
     assert "act-batcher-closing" not in {t.name for t in threading.enumerate()}
     assert network.sizes == []
@@ -500,9 +507,9 @@ def test_close_lets_the_batch_in_flight_finish() -> None:
     network = Gate()
     executor = Executor(networks={"default": network}, action_names=names(3))
     batcher = ActBatcher(name="act-batcher-draining")
-    in_flight = batcher.submit(executor, np.array([0.0, 0.0, 1.0], dtype=np.float32))
+    in_flight = submit_act(batcher, executor, np.array([0.0, 0.0, 1.0], dtype=np.float32))
     assert network.started.wait(WAIT)
-    queued = batcher.submit(executor, np.ones(3, dtype=np.float32))
+    queued = submit_act(batcher, executor, np.ones(3, dtype=np.float32))
     closing = threading.Thread(target=batcher.close)
     closing.start()
     with pytest.raises(BatcherClosedError):

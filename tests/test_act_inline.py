@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from batched_acts import submit_act
 from torch import nn
 
 from hybrid_agent.executor import Executor
-from hybrid_agent.executor.batching import ActBatcher, Activity
+from hybrid_agent.serving.batching import ActBatcher, Activity
 
 WAIT = 60.0  # seconds: only so that a bug fails the test instead of hanging it
 
@@ -32,7 +33,7 @@ def executor_of(network: nn.Module) -> Executor:
 def frozen(monkeypatch: pytest.MonkeyPatch) -> list[float]:
     """The batcher's clock, stopped at 100 s; a test moves it by setting ``frozen[0]``."""
     now = [100.0]
-    monkeypatch.setattr("hybrid_agent.executor.batching.time.monotonic", lambda: now[0])
+    monkeypatch.setattr("hybrid_agent.serving.batching.time.monotonic", lambda: now[0])
     return now
 
 
@@ -72,13 +73,13 @@ def test_nobody_acts_inline_while_requests_are_queued_held_or_served(
     with ActBatcher(alone_s=0.02) as batcher:
         with batcher.hold():
             assert not batcher.claim_inline(alone, network)  # held: requests are to queue
-            queued = batcher.submit(other, np.ones(3, dtype=np.float32))
+            queued = submit_act(batcher, other, np.ones(3, dtype=np.float32))
         # Released: the queued request is served by the worker, then the batcher is idle.
         assert queued.result(WAIT).action == 0
         frozen[0] += 1.0  # the other caller is forgotten
         assert batcher.claim_inline(alone, network)
         with batcher.hold():
-            batcher.submit(other, np.ones(3, dtype=np.float32))
+            submit_act(batcher, other, np.ones(3, dtype=np.float32))
             frozen[0] += 1.0
             assert not batcher.claim_inline(alone, network)  # queued, even if not held
     with ActBatcher(alone_s=0.02) as closed:

@@ -13,7 +13,7 @@ import pytest
 from analysis_fixtures import VP, pinball_episode
 from openai_stub import OpenAIStub, chat_reply
 
-from hybrid_agent.analysis import analyze_command
+from hybrid_agent.commands import analyze as analyze_command
 from hybrid_agent.analysis.render_html import render_html
 from hybrid_agent.analysis.render_markdown import md_code_block, md_text, render_markdown
 from hybrid_agent.analysis.report import build_report

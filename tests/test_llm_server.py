@@ -27,13 +27,14 @@ from hybrid_agent.contracts import Cadence, EpisodeRecord, PlannerCall
 from hybrid_agent.envs import make_env
 from hybrid_agent.executor.checkpoint import load_executor
 from hybrid_agent.planner import LLMPlanner
+from hybrid_agent.commands.planner import probe_inputs
 from hybrid_agent.planner.checks import (
     analysis_problems,
     curriculum_problems,
     reward_problems,
     strategy_problems,
 )
-from hybrid_agent.planner.probe import probe, probe_inputs
+from hybrid_agent.planner.probe import probe
 from hybrid_agent.store.models_registry import SHIPPED_MODELS_DIR
 
 REASON = llama_server_available()
@@ -73,7 +74,8 @@ def outcome(call: Any) -> str:
 
 def test_every_answer_kind_is_answered_validated_and_counted(llama: LlamaServer) -> None:
     planner = LLMPlanner(settings=settings_for(llama))
-    ctx, task, digest = probe_inputs()
+    inputs = probe_inputs()
+    ctx, task, digest = inputs.ctx, inputs.task, inputs.digest
     before = llama.completions_served()
     try:
         strategy = planner.strategy(ctx)
@@ -101,7 +103,7 @@ def test_every_answer_kind_is_answered_validated_and_counted(llama: LlamaServer)
 
 def test_a_prompt_longer_than_the_context_is_trimmed_to_fit(tmp_path: Path) -> None:
     model = write_tiny_gguf(tmp_path / "tiny.gguf", n_ctx=4096)
-    ctx, _, _ = probe_inputs()
+    ctx = probe_inputs().ctx
     long = ctx.model_copy(update={"recent_rewards": [float(i % 7) for i in range(256)]})
     with run_llama_server(model, n_ctx=4096, log_dir=tmp_path) as small:
         planner = LLMPlanner(settings=settings_for(small, dialect="json_object_schema"))
@@ -117,7 +119,7 @@ def test_a_prompt_longer_than_the_context_is_trimmed_to_fit(tmp_path: Path) -> N
 
 
 def test_planner_check_reports_the_working_dialect(llama: LlamaServer) -> None:
-    report = probe(settings_for(llama))
+    report = probe(settings_for(llama), probe_inputs())
     assert report.reachable and report.model_listed and report.problem is None
     accepted = {d.dialect: d.accepted for d in report.dialects}
     assert accepted == {

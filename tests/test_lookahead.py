@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 import pytest
@@ -18,7 +17,7 @@ from hybrid_agent.contracts import (
     conditions_hold,
 )
 from hybrid_agent.envs import make_env
-from hybrid_agent.envs.lookahead import ActionCheck
+from hybrid_agent.envs.lookahead import ActionCheck, CompiledLookahead, compile_lookahead
 
 VP = "ALE/VideoPinball-v5"
 NOOP, FIRE, UP, DOWN = 0, 1, 2, 5
@@ -33,6 +32,10 @@ def _look(**kw: object) -> Lookahead:
     return Lookahead(when=[BALL_LOW], probe_actions=["UP"], **kw)  # type: ignore[arg-type]
 
 
+def _plan(names: list[str], **kw: object) -> CompiledLookahead:
+    return compile_lookahead(_look(**kw), names)
+
+
 def _deterministic_pinball() -> tuple[object, list[str]]:
     env = make_env(VP, seed=0, nudge=0, repeat_action_probability=0.0, noop_max=0)
     return env, list(env.unwrapped.get_action_meanings()[:6])  # type: ignore[attr-defined]
@@ -42,11 +45,13 @@ def _launch_then_noop(env: object, steps: int, check: ActionCheck | None = None)
     """Lives after each step of LAUNCH then NOOP (with ``check`` from step 1050 on)."""
     env.reset(seed=0)  # type: ignore[attr-defined]
     ale = env.unwrapped.ale  # type: ignore[attr-defined]
+    plan = _plan(check._action_names) if check is not None else None
     lives = []
     for t in range(steps):
         action = LAUNCH[t] if t < len(LAUNCH) else NOOP
-        if check is not None and t >= 1050:
-            action = check.apply(action, _look(), {"ball_y": float(ale.getRAM()[68])})
+        low = plan is not None and conditions_hold(plan.when, {"ball_y": float(ale.getRAM()[68])})
+        if check is not None and plan is not None and t >= 1050 and low:
+            action, _ = check.choose(action, plan)
         env.step(action)  # type: ignore[attr-defined]
         lives.append(ale.lives())
     return lives
@@ -109,10 +114,9 @@ def test_only_ale_games_can_be_copied() -> None:
 
 
 def test_unknown_lookahead_action_is_refused_when_compiled() -> None:
-    env, names = _deterministic_pinball()
-    check = ActionCheck(env, names)  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="unknown action"):
-        check.compile(Lookahead(when=[BALL_LOW], probe_actions=["UPFIRE"]))  # dropped: nudge=0
+    _, names = _deterministic_pinball()
+    with pytest.raises(ValueError, match=r"strategy\.lookahead: unknown action"):
+        compile_lookahead(Lookahead(when=[BALL_LOW], probe_actions=["UPFIRE"]), names)  # no nudge
 
 
 def test_the_check_saves_a_ball_that_holding_noop_loses() -> None:
@@ -136,11 +140,12 @@ def test_trying_actions_leaves_the_real_game_and_its_sticky_actions_alone() -> N
         env = make_env(VP, seed=7, nudge=0)
         names = list(env.unwrapped.get_action_meanings()[:6])  # type: ignore[attr-defined]
         check = ActionCheck(env, names)
+        plan = _plan(names, horizon=4)
         obs, _ = env.reset(seed=7)
         frames = []
         for a in actions:
             if tried:
-                check.choose(int(a), _look(horizon=4))
+                check.choose(int(a), plan)
             obs, *_ = env.step(int(a))
             frames.append(np.asarray(obs).copy())
         screens.append(np.stack(frames))
@@ -154,10 +159,8 @@ def test_a_safe_action_is_kept() -> None:
     env.reset(seed=0)  # type: ignore[attr-defined]
     for a in LAUNCH:  # the ball is on its way up: nothing is lost within 16 steps
         env.step(a)  # type: ignore[attr-defined]
-    assert check.choose(DOWN, _look()) == DOWN
-    assert check.apply(DOWN, None, {"ball_y": 150.0}) == DOWN  # no lookahead
-    assert check.apply(DOWN, _look(), {"ball_y": 10.0}) == DOWN  # its condition false
-    assert check.stats.replaced == 0
+    assert check.choose(DOWN, _plan(names)) == (DOWN, "kept")
+    assert check.stats.replaced == 0 and check.stats.checked == 1
 
 
 # ---------------------------------------------------------------------------- the agent
@@ -189,216 +192,23 @@ def test_run_episode_applies_the_planners_lookahead_and_reports_it() -> None:
     dqn.close()
 
 
-# ---------------------------------------------------------------------------- the executor's values
+# ---------------------------------------------------------------------------- which plan
 
 
-def _at_the_drain(env: object) -> None:
-    """The deterministic game of LAUNCH then NOOP, up to a step whose NOOP the copy sees lose
-    the ball (within 16 steps) while other plans keep it."""
+def test_of_the_plans_that_keep_the_ball_the_one_scoring_most_is_taken() -> None:
+    env, names = _deterministic_pinball()
+    check = ActionCheck(env, names)  # type: ignore[arg-type]
     _launch_then_noop(env, DRAIN_STEP - 10)
-
-
-def test_a_plans_leaf_is_the_observation_the_real_game_gives() -> None:
-    env, names = _deterministic_pinball()
-    check = ActionCheck(env, names, values=lambda obs: np.zeros(len(obs)))  # type: ignore[arg-type]
-    env.reset(seed=0)  # type: ignore[attr-defined]
-    for a in LAUNCH:
-        env.step(a)  # type: ignore[attr-defined]
-    plan = check.compile(_look(horizon=8))
-    ale = env.unwrapped.ale  # type: ignore[attr-defined]
-    tried = check._try(ale.cloneState(), ale.lives(), (UP, UP, UP), plan, leaf=True)
-    score = 0.0
-    for a in (UP, UP, UP) + (NOOP,) * 5:  # the same plan, in the real game (sticky actions off)
-        obs, reward, *_ = env.step(a)  # type: ignore[attr-defined]
-        score += float(reward)
-    assert tried.kept and tried.score == score
-    assert tried.leaf is not None and tried.leaf.dtype == np.uint8
-    assert np.array_equal(tried.leaf, np.asarray(obs))
-
-
-def test_the_executors_values_choose_among_the_plans_that_keep_the_ball() -> None:
-    env, names = _deterministic_pinball()
-    look = _look()
-    plain = ActionCheck(env, names)  # type: ignore[arg-type]
-    _at_the_drain(env)
-    # NOOP loses the ball here. Of the plans that keep it, flipping at once (UP) scores less
-    # over the horizon than waiting, so the score alone waits (measured: 200 against 1,200).
-    assert plain.choose(NOOP, look) == NOOP
-    assert plain.stats.hopeless == 0 and plain.stats.copy_steps > look.horizon
-
-    seen: list[np.ndarray] = []
-
-    def first_is_best(obs: np.ndarray) -> np.ndarray:
-        seen.append(obs)
-        worth = np.zeros(len(obs))
-        worth[0] = 1e9  # the first plan that keeps the ball is worth most after the horizon
-        return worth
-
-    valued = ActionCheck(env, names, values=first_is_best)  # type: ignore[arg-type]
-    _at_the_drain(env)
-    assert valued.choose(NOOP, look) == UP
-    plan = valued.compile(look)
+    plan = _plan(names)
     ale = env.unwrapped.ale  # type: ignore[attr-defined]
     state, lives = ale.cloneState(), ale.lives()
-    kept = [p for p in plan.plans if valued._try(state, lives, p, plan, leaf=False).kept]
-    assert kept[0][0] == UP and len(kept) >= 2
-    assert len(seen) == 1 and seen[0].shape == (len(kept), 4, 84, 84)  # one batch, kept only
-    assert (valued.stats.valued, valued.stats.replaced) == (1, 1)
-    # equal values leave the choice to the (discounted) score
-    flat = ActionCheck(env, names, values=lambda obs: np.zeros(len(obs)))  # type: ignore[arg-type]
-    _at_the_drain(env)
-    assert flat.choose(NOOP, look) == NOOP
-
-
-def test_a_lost_try_is_kept_as_the_transitions_the_real_game_gives() -> None:
-    env, names = _deterministic_pinball()
-    check = ActionCheck(env, names, record_losses=True)  # type: ignore[arg-type]
-    _launch_then_noop(env, DRAIN_STEP - 11)
-    obs, *_ = env.step(NOOP)  # type: ignore[attr-defined]  # where _at_the_drain stops
-    ale = env.unwrapped.ale  # type: ignore[attr-defined]
-    lives = ale.lives()
-    check.choose(NOOP, _look())  # NOOP held loses the ball here; waiting, then UP, keeps it
-    assert check.stats.hopeless == 0
-    losses = check.take_losses(np.asarray(obs))
-    assert losses and check.take_losses(np.asarray(obs)) == []  # taken once
-    assert all(steps[-1].life_lost and len(steps) <= 16 for steps in losses)
-    own = losses[0]  # the executor's action held: NOOP throughout
-    assert [step.action for step in own] == [NOOP] * len(own)
-    assert np.array_equal(own[0].obs, np.asarray(obs))
-    for step in own:  # the same steps in the real game (sticky actions off) give the same
-        real_obs, reward, *_ = env.step(NOOP)  # type: ignore[attr-defined]
-        assert np.array_equal(step.next_obs, np.asarray(real_obs)) and step.reward == reward
-    assert ale.lives() < lives
-    quiet = ActionCheck(env, names)  # type: ignore[arg-type]
-    env.reset(seed=0)  # type: ignore[attr-defined]
-    assert quiet.take_losses(np.zeros((4, 84, 84), np.uint8)) == []  # off unless asked
-
-
-def test_values_need_make_envs_observations() -> None:
-    env = make_env(VP, seed=0, nudge=0)
-    from gymnasium.wrappers import FlattenObservation
-
-    flat = FlattenObservation(env)
-    with pytest.raises(ValueError, match="make_env's observations"):
-        ActionCheck(flat, ["NOOP"] * 6, values=lambda obs: np.zeros(len(obs)))
-    assert ActionCheck(flat, [str(i) for i in range(6)]) is not None  # no values: any shape
-    with pytest.raises(ValueError, match="record_losses: need make_env's observations"):
-        ActionCheck(flat, [str(i) for i in range(6)], record_losses=True)
-
-
-# ---------------------------------------------------------------------------- in training
-
-
-def _pinball_dqn(train_lookahead: bool, losses: bool = False, buffer: int = 2_000) -> object:
-    from hybrid_agent.executor import DQN, load_config
-
-    config = load_config(
-        {
-            "preset": "videopinball",
-            "buffer_size": buffer,
-            "learning_starts": 10_000,  # no update: only what is stored matters here
-            "guide_margin": 0.8,
-            "train_lookahead": train_lookahead,
-            "train_lookahead_losses": losses,
-        }
-    )
-    return DQN(config=config, env_id=VP, seed=0, env_overrides={"nudge": 0})
-
-
-def _learn(dqn: object, steps: int) -> None:
-    from hybrid_agent.planner import RulesPlanner
-    from hybrid_agent.training.strategist import PlanningStrategist
-
-    strategist = PlanningStrategist.for_dqn(
-        dqn,  # type: ignore[arg-type]
-        RulesPlanner(),
-        cadence=Cadence(every_n=100, mode="sync"),
-    )
-    try:
-        dqn.learn(steps, strategist=strategist)  # type: ignore[attr-defined]
-    finally:
-        strategist.close()
-
-
-def test_training_can_take_and_teach_the_actions_the_copy_chooses(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    # the real copy: the rules planner's lookahead is checked on the training game
-    dqn = _pinball_dqn(True)
-    _learn(dqn, 1_500)
-    stats = dqn.lookahead_stats  # type: ignore[attr-defined]
-    assert stats is not None and stats.checked > 0 and stats.copy_steps >= stats.checked
-    dqn.close()  # type: ignore[attr-defined]
-    off = _pinball_dqn(False)
-    _learn(off, 300)
-    assert off.lookahead_stats is None  # type: ignore[attr-defined]
-    off.close()  # type: ignore[attr-defined]
-
-    # what is stored: a copy that always answers RIGHT makes every checked step a RIGHT,
-    # taught as the guide; the other steps keep the executor's action and the rules' guide
-    replaced: list[int] = []
-
-    def always_right(self: ActionCheck, action: int, look: object, features: object) -> int:
-        replaced.append(action)
-        return 3  # RIGHT
-
-    monkeypatch.setattr(ActionCheck, "apply", always_right)
-    dqn = _pinball_dqn(True)
-    _learn(dqn, 600)
-    sample = dqn.replay.sample(500)  # type: ignore[attr-defined]
-    dqn.close()  # type: ignore[attr-defined]
-    assert replaced and any(a != 3 for a in replaced)
-    assert sample.guides is not None
-    assert np.all(sample.guides[sample.actions != 3] != 3)
-    assert np.all(sample.guides[sample.guides == 3] == sample.actions[sample.guides == 3])
-    assert np.mean(sample.actions == 3) > 0.5  # the strategies hold throughout training
-
-
-def test_training_says_when_its_lookahead_or_guide_margin_can_do_nothing() -> None:
-    from hybrid_agent.executor import DQN, load_config
-
-    dqn = _pinball_dqn(True)
-    with pytest.warns(UserWarning, match="no strategist") as caught:
-        dqn.learn(5)  # type: ignore[attr-defined]
-    assert "guide_margin=0.8" in str(caught[0].message)
-    assert "train_lookahead" in str(caught[0].message)
-    assert dqn.lookahead_stats is None  # type: ignore[attr-defined]
-    with warnings.catch_warnings():  # with strategies on an Atari game, all is in use
-        warnings.simplefilter("error")
-        _learn(_pinball_dqn(True), 5)
-    cart = DQN(
-        config=load_config({"preset": "cartpole", "train_lookahead": True}),
-        env_id="CartPole-v1",
-        seed=0,
-    )
-    with pytest.warns(UserWarning, match="not an ALE game"):
-        _learn(cart, 5)
-
-
-def test_training_stores_the_copys_lost_tries_as_episodes_of_their_own(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    taken: list[list[object]] = []
-    original = ActionCheck.take_losses
-
-    def spy(self: ActionCheck, obs: np.ndarray) -> list[list[object]]:
-        losses = original(self, obs)
-        taken.extend(losses)  # type: ignore[arg-type]
-        return losses  # type: ignore[return-value]
-
-    monkeypatch.setattr(ActionCheck, "take_losses", spy)
-    dqn = _pinball_dqn(True, losses=True, buffer=5_000)
-    _learn(dqn, 1_500)
-    replay = dqn.replay  # type: ignore[attr-defined]
-    stored = sum(len(steps) for steps in taken)
-    assert taken and dqn.copy_transitions == stored  # type: ignore[attr-defined]
-    assert dqn.num_timesteps == 1_500  # type: ignore[attr-defined]  # env steps only
-    assert len(replay) == 1_500 + stored
-    # each lost try ends terminal there (terminal_on_life_loss), beside the real lost lives
-    terminals = int(replay._terminated[: len(replay)].sum())
-    assert terminals >= len(taken)
-    sample = replay.sample(200)  # the real and the copy's steps sample together
-    assert sample.obs.shape == (200, 4, 84, 84)
-    dqn.close()  # type: ignore[attr-defined]
-    with pytest.raises(ValueError, match="needs train_lookahead"):
-        _pinball_dqn(False, losses=True)
+    assert not check._try(state, lives, (NOOP,) * plan.hold, plan).kept  # NOOP loses it here
+    kept = [(p, check._try(state, lives, p, plan)) for p in plan.plans]
+    kept = [(p, t) for p, t in kept if t.kept]
+    assert kept[0][0][0] == UP and len(kept) >= 2  # flipping at once keeps it, among others
+    best = max(kept, key=lambda pt: pt[1].score)  # the earliest of the best on a tie
+    first = best[0][0] if best[0] else plan.idle
+    # Flipping at once scores less over the horizon than waiting (measured: 200 against
+    # 1,200), so the score waits: NOOP now, which is also the executor's action.
+    assert check.choose(NOOP, plan) == (first, "kept" if first == NOOP else "replaced")
+    assert first == NOOP and check.stats.hopeless == 0

@@ -20,7 +20,7 @@ from server_fixture import LiveServer, run_server, server_settings_for
 from waiting import wait_until
 
 from hybrid_agent.executor import load_network
-from hybrid_agent.executor.batching import ActBatcher
+from hybrid_agent.serving.batching import ActBatcher
 from hybrid_agent.store.models_registry import SHIPPED_MODELS_DIR
 
 VP = "ALE/VideoPinball-v5"

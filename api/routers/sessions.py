@@ -1,24 +1,19 @@
 """``/v1/sessions``: act for the caller's env observation by observation, or step a server env.
 
-The act path is the latency-critical one: it runs on the event loop (an MLP forward pass is
-tens of microseconds; a thread hop would cost more), writes nothing to the database, and
-answers with pre-serialised JSON. Image-observation models (a CNN forward costs milliseconds)
-go through the app's act batcher instead: acts of different sessions of one model that arrive
-together share one forward, run on the batcher's thread. Sessions with the LLM planner are the
-exception to both: a planner call may wait on HTTP (``sync`` mode), so their act and step run
-in the thread pool.
+HTTP only: parse, look up, map errors, answer. Where an act runs (inline on the event loop,
+in a worker thread, or batched with other sessions' acts) and how it holds the session's lock
+is ``hybrid_agent/serving/acting.py``'s. The act path writes nothing to the database and
+answers with pre-serialised JSON, through :class:`ActFastPath` (no FastAPI routing).
 """
 
 from __future__ import annotations
 
-import asyncio
 import re
 import secrets
 import time
 from typing import Any
 
 from fastapi import APIRouter, Request, Response, status
-from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -45,17 +40,17 @@ from api.schemas import (
     StepResponse,
 )
 from api.validation import check_env_id, parse_observation
-from hybrid_agent.executor.batching import ActBatcher, QueueFullError
-from hybrid_agent.planning import PlannedStep
+from hybrid_agent.executor.step import Decision as Decided
 from hybrid_agent.serving import (
-    ActOutcome,
     EpisodeOverError,
+    InvalidFeaturesError,
     ModelError,
     Session,
     SessionLimitError,
     SessionManager,
-    StepOutcome,
+    acting,
 )
+from hybrid_agent.serving.batching import QueueFullError
 from hybrid_agent.store import is_id
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
@@ -107,18 +102,20 @@ def _public(session: Session, sessions: SessionManager) -> SessionPublic:
     )
 
 
-def _decision(session: Session, d: ActOutcome) -> Decision:
-    r = d.result
+def _decision(session: Session, d: Decided) -> Decision:
+    assert d.q_values is not None  # a session's steps always run the forward
     return Decision(
-        action=r.action,
-        action_name=session.model.action_names[r.action],
-        q_values=r.q_values.tolist(),
-        skill=r.skill,
-        epsilon=r.epsilon,
-        explored=r.explored,
+        action=d.action,
+        action_name=session.model.action_names[d.action],
+        executor_action=d.executor_action,
+        q_values=d.q_values.tolist(),
+        skill=d.skill,
+        epsilon=d.epsilon,
+        explored=d.explored,
         step=d.step,
         strategy=d.strategy,
         strategy_source=d.strategy_source,
+        lookahead=d.lookahead,
     )
 
 
@@ -168,8 +165,8 @@ def get_session(session_id: SessionId, sessions: SessionsDep) -> SessionPublic:
     return _public(_session(sessions, session_id), sessions)
 
 
-def _act_request(session_id: str, raw_body: bytes, state: Any) -> tuple[ActRequest, Session, Any]:
-    """The validated body, the session and the observation of an act request."""
+def _act_request(session_id: str, raw_body: bytes, state: Any) -> tuple[Session, acting.ActInput]:
+    """The session and the validated act of an act request's body."""
     try:
         body = ActRequest.model_validate_json(raw_body)
     except ValidationError as e:
@@ -181,113 +178,39 @@ def _act_request(session_id: str, raw_body: bytes, state: Any) -> tuple[ActReque
     obs = parse_observation(
         body.observation, body.observation_b64, shape=model.obs_shape, dtype=model.obs_dtype
     )
-    return body, session, obs
-
-
-def _begin_act(session: Session, body: ActRequest, obs: Any) -> PlannedStep:
-    try:
-        return session.begin_act(
-            obs,
-            reward=body.reward,
-            lives=body.lives,
-            episode_start=body.episode_start,
-            features=body.features,
-        )
-    except ValueError as e:
-        raise ProblemError(422, str(e), kind="invalid-features") from None
-
-
-def _answer(state: Any, session: Session, outcome: ActOutcome, start: float) -> Response:
-    metrics: Metrics = state.metrics
-    metrics.act_latency.labels(session.model.name or "untrained").observe(
-        time.perf_counter() - start
+    given = acting.ActInput(
+        obs,
+        reward=body.reward,
+        lives=body.lives,
+        episode_start=body.episode_start,
+        features=body.features,
     )
-    return Response(_decision(session, outcome).model_dump_json(), media_type=JSON)
+    return session, given
 
 
-def act(session_id: str, raw_body: bytes, state: Any) -> Response:
+async def act(session_id: str, raw_body: bytes, state: Any) -> Response:
     """``POST /v1/sessions/{id}/act``: shared by the route and by :class:`ActFastPath`.
 
     Validates the body straight from its bytes with pydantic, takes the services from
     ``app.state`` (what SessionsDep and MetricsDep read too) and answers with pre-serialised
-    JSON. Raises :class:`ProblemError` for anything the caller got wrong.
+    JSON. Raises :class:`ProblemError` for anything the caller got wrong, and 429 when the act
+    batcher's queue is full.
     """
-    return _act_parsed(state, *_act_request(session_id, raw_body, state))
-
-
-def _act_parsed(state: Any, body: ActRequest, session: Session, obs: Any) -> Response:
+    session, given = _act_request(session_id, raw_body, state)
     start = time.perf_counter()
-    with session.lock:
-        outcome = _act_locked(session, body, obs)
-    return _answer(state, session, outcome, start)
-
-
-def _act_locked(session: Session, body: ActRequest, obs: Any) -> ActOutcome:
-    """One act with its forward here, on this thread; the caller holds ``session.lock``."""
-    planned = _begin_act(session, body, obs)
-    result = session.agent.executor.act(
-        obs, planned.strategy, explore=session.agent.explore, features=planned.features
-    )
-    return session.end_act(planned, result)
-
-
-async def act_batched(
-    session_id: str, raw_body: bytes, state: Any, batcher: ActBatcher
-) -> Response:
-    """:func:`act` with the forward pass done by the act batcher, shared with the acts of other
-    sessions of the same model that arrive together (one forward for all of them, off the
-    event loop). Same answers and errors as :func:`act`; 429 when the batcher's queue is full.
-    A session that acts alone (``ActBatcher.claim_inline``), one whose lock is taken (a
-    concurrent act of the same session) or one that is not batched (:attr:`Session.batched`)
-    is served as :func:`act` serves it."""
-    body, session, obs = _act_request(session_id, raw_body, state)
-    if not session.batched:
-        return _act_parsed(state, body, session, obs)
-    if not session.lock.acquire(blocking=False):
-        # Waiting for the lock on the event loop would stall it: wait in a thread instead.
-        return await run_in_threadpool(act, session_id, raw_body, state)
-    start = time.perf_counter()
-    executor = session.agent.executor
-    if batcher.claim_inline(executor, executor.networks[executor.default]):
-        # Alone (no other session of this model acting): a hand-off to the batcher's thread
-        # would only add latency, so act here as `act` does.
-        try:
-            outcome = _act_locked(session, body, obs)
-        finally:
-            session.lock.release()
-        state.metrics.act_inline.inc()
-        return _answer(state, session, outcome, start)
     try:
-        batcher.ensure_room()  # before the session's step begins: a 429 leaves it as it was
-        planned = _begin_act(session, body, obs)
-        future = batcher.submit(
-            session.agent.executor,
-            obs,
-            planned.strategy,
-            session.agent.explore,
-            features=planned.features,
-        )
+        acted = await acting.act(session, given, getattr(state, "act_batcher", None))
+    except InvalidFeaturesError as e:
+        raise ProblemError(422, str(e), kind="invalid-features") from None
     except QueueFullError as e:
-        session.lock.release()
         raise ProblemError(429, str(e), kind="busy", headers={"Retry-After": "1"}) from None
-    except BaseException:
-        session.lock.release()
-        raise
-    try:
-        result = await asyncio.wrap_future(future)
-    except asyncio.CancelledError:
-        # The client went away. The worker may still be deciding with this session's
-        # executor (its RNG): the lock goes only once the request is done or dropped.
-        future.add_done_callback(lambda _: session.lock.release())
-        raise
-    except BaseException:
-        session.lock.release()
-        raise
-    try:
-        outcome = session.end_act(planned, result)
-    finally:
-        session.lock.release()
-    return _answer(state, session, outcome, start)
+    metrics: Metrics = state.metrics
+    if acted.inline:
+        metrics.act_inline.inc()
+    metrics.act_latency.labels(session.model.name or "untrained").observe(
+        time.perf_counter() - start
+    )
+    return Response(_decision(session, acted.decision).model_dump_json(), media_type=JSON)
 
 
 @router.post(
@@ -308,24 +231,7 @@ async def act_session(session_id: SessionId, request: Request) -> Response:
     Served by :class:`ActFastPath` in the app; this route documents it and serves it when the
     app is built without the fast path.
     """
-    return await act_off_loop_if_needed(session_id, await request.body(), request.app.state)
-
-
-def _blocks(state: Any, session_id: str) -> bool:
-    """Whether this session's decisions may wait on I/O (``Session.waits_on_io``)."""
-    try:
-        return bool(state.sessions.get(session_id).waits_on_io)
-    except KeyError:
-        return False
-
-
-async def act_off_loop_if_needed(session_id: str, raw_body: bytes, state: Any) -> Response:
-    if _blocks(state, session_id):
-        return await run_in_threadpool(act, session_id, raw_body, state)
-    batcher: ActBatcher | None = getattr(state, "act_batcher", None)
-    if batcher is not None:
-        return await act_batched(session_id, raw_body, state, batcher)
-    return act(session_id, raw_body, state)
+    return await act(session_id, await request.body(), request.app.state)
 
 
 class ActFastPath:
@@ -359,9 +265,7 @@ class ActFastPath:
                 chunks.append(message.get("body", b""))
                 if not message.get("more_body", False):
                     break
-            response = await act_off_loop_if_needed(
-                match.group(1), b"".join(chunks), scope["app"].state
-            )
+            response = await act(match.group(1), b"".join(chunks), scope["app"].state)
         except ProblemError as e:
             if e.status_code == 413:  # the rest of the body is unread: this connection is done
                 e.headers = {**(e.headers or {}), "Connection": "close"}
@@ -393,10 +297,7 @@ async def step_session(
         raise unprocessable("body.action", f"must be < {n_actions} (the env's actions)")
     start = time.perf_counter()
     try:
-        if session.waits_on_io:  # may wait on HTTP: not on the event loop
-            outcome = await run_in_threadpool(_locked_step, session, body.action)
-        else:
-            outcome = _locked_step(session, body.action)
+        outcome = await acting.step(session, body.action)
     except EpisodeOverError as e:
         raise ProblemError(409, str(e), kind="episode-over") from None
     metrics.act_latency.labels(session.model.name or "untrained").observe(
@@ -407,7 +308,7 @@ async def step_session(
         **d.model_dump(exclude={"action", "action_name"}),
         action=outcome.action,
         action_name=session.model.action_names[outcome.action],
-        overridden=outcome.action != outcome.decision.result.action,
+        overridden=outcome.action != outcome.decision.action,
         reward=outcome.reward,
         terminated=outcome.terminated,
         truncated=outcome.truncated,
@@ -417,11 +318,6 @@ async def step_session(
         observation=outcome.observation.tolist() if body.include_observation else None,
     )
     return Response(result.model_dump_json(), media_type=JSON)
-
-
-def _locked_step(session: Session, action: int | None) -> StepOutcome:
-    with session.lock:
-        return session.step(action)
 
 
 @router.post(

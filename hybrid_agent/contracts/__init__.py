@@ -29,6 +29,7 @@ from hybrid_agent.contracts.curriculum import (
 from hybrid_agent.contracts.episode import (
     STEP_ARRAYS,
     EpisodeRecord,
+    LookaheadOutcome,
     LookaheadStats,
     StrategyChange,
 )
@@ -52,8 +53,10 @@ from hybrid_agent.contracts.planner import (
     Capability,
     Outcome,
     Planned,
+    PlannedStep,
     Planner,
     PlannerCall,
+    StepPlan,
     Stopwatch,
 )
 from hybrid_agent.contracts.report import Plot, Report
@@ -94,11 +97,13 @@ __all__ = [
     "Finding",
     "FindingKind",
     "Lookahead",
+    "LookaheadOutcome",
     "LookaheadStats",
     "Name",
     "Outcome",
     "OverrideValue",
     "Planned",
+    "PlannedStep",
     "Planner",
     "PlannerCall",
     "PlannerKind",
@@ -113,6 +118,7 @@ __all__ = [
     "RewardTerm",
     "Severity",
     "ShortText",
+    "StepPlan",
     "Stopwatch",
     "Strategy",
     "StrategyChange",

@@ -7,6 +7,7 @@ analysis detectors and the HTTP API. Raw game reward and shaped reward are kept 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -35,6 +36,13 @@ class StrategyChange:
     source: str  # "rules", "llm", or "fallback:<reason>"
     requested_at_step: int
     latency_ms: float
+
+
+# What a strategy's lookahead did at one step: none in force (off), its conditions false
+# (not_due), no copy of the game to try it on (no_copy: a client-side env), or what the check
+# on the copy found: the executor's action kept every life (kept), another plan's first step was
+# taken (replaced), or no plan kept every life and the executor's action stood (hopeless).
+LookaheadOutcome = Literal["off", "not_due", "no_copy", "kept", "replaced", "hopeless"]
 
 
 @dataclass(slots=True)

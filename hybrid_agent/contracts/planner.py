@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Generic, Literal, Protocol, TypeVar, runtime_checkable
+from typing import Any, Generic, Literal, Protocol, TypeVar, runtime_checkable
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -50,6 +51,50 @@ class Planned(Generic[T]):
 
     value: T
     call: PlannerCall
+
+
+@dataclass(slots=True)  # not frozen: built on every step, and frozen init costs 3x more
+class PlannedStep:
+    """What planning decided for one step, before the executor acts."""
+
+    step: int  # 0-based within the episode
+    strategy: Strategy | None  # in force for this step; None = the executor acts alone
+    source: str | None  # of the last strategy change: rules | llm | fallback:... | expired
+    features: Mapping[str, float] | None  # for its rules and lookahead; None when it has neither
+    call: PlannerCall | None = None  # the newest call recorded while planning this step
+
+
+class StepPlan(Protocol):
+    """What the agent step asks of planning each step (``hybrid_agent.planning.PlanningLoop``
+    is the one implementation): begin an episode, plan a step, hear what happened."""
+
+    def begin(
+        self,
+        info: Mapping[str, Any] | None = None,
+        *,
+        env: Any = None,
+        obs: Any = None,
+        step: int = 0,
+    ) -> None: ...
+
+    def before_step(self, step: int | None = None) -> PlannedStep: ...
+
+    def taken(self, action: int) -> None: ...
+
+    def observe(
+        self,
+        obs: Any = None,
+        *,
+        reward: float | None = None,
+        info: Mapping[str, Any] | None = None,
+        features: Mapping[str, float] | None = None,
+    ) -> None: ...
+
+    def after_step(
+        self, action: int, reward: float, info: Mapping[str, Any], *, obs: Any = None
+    ) -> float: ...
+
+    def finish(self, *, wait: bool = True) -> None: ...
 
 
 @dataclass

@@ -20,13 +20,14 @@ A rule's feature missing from `features` makes its condition false (features are
 name where a describer is known, as action names are).
 
 Each strategy is compiled once into index arrays (bias vector, mask, allowed indices per rule
-and for the strategy itself) and cached by object identity, so the per-step cost is one
+and for the strategy itself, and its lookahead's plans: `envs.lookahead.compile_lookahead`) and
+cached by object identity, so the per-step cost is one
 forward pass, at most 32 float comparisons and a few numpy ops on an `n_actions`-long vector.
 Not thread-safe: one executor per acting thread.
 
 `act` is `prepare` (compile the strategy, check the observation), one `forward`, then `decide`
 (the strategy's direction and the exploration draws on this executor's RNG). The act batcher
-(`executor/batching.py`) runs the same three for many executors with one forward per batch.
+(`serving/batching.py`) runs the same three for many executors with one forward per batch.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from hybrid_agent.contracts import (
     compile_conditions,
     conditions_hold,
 )
+from hybrid_agent.envs.lookahead import CompiledLookahead, compile_lookahead
 from hybrid_agent.executor.value_transform import ScoreUnits
 
 _PLAN_CACHE_SIZE = 64
@@ -99,6 +101,7 @@ class _Plan:
     obs_shape: tuple[int, ...] | None
     base: _Direction
     rules: tuple[_Rule, ...]
+    lookahead: CompiledLookahead | None  # the strategy's, against the same action names
 
     def direction(self, features: Mapping[str, float] | None) -> _Direction:
         if features is not None:
@@ -123,6 +126,10 @@ class PreparedAct:
     @property
     def skill(self) -> str:
         return self.plan.skill
+
+    @property
+    def lookahead(self) -> CompiledLookahead | None:
+        return self.plan.lookahead
 
 
 class Executor:
@@ -258,12 +265,16 @@ class Executor:
 
     def select(
         self, obs: npt.ArrayLike, *, epsilon: float = 0.0, temperature: float | None = None
-    ) -> int:
-        """Training's lean path: default skill, no strategy, no forward pass when exploring."""
+    ) -> tuple[int, bool]:
+        """Training's lean path: default skill, no strategy, no forward pass when exploring.
+        The action and whether it was explored; the same draws as `act` with no strategy."""
         if epsilon > 0.0 and self._rng.random() < epsilon:
-            return int(self._rng.integers(self._all.size))
+            return int(self._rng.integers(self._all.size)), True
         q = self._q_one(self._plan(None), obs)
-        return int(q.argmax()) if temperature is None else self._boltzmann(q, temperature)
+        if temperature is None:
+            return int(q.argmax()), False
+        action = self._boltzmann(q, temperature)
+        return action, action != int(q.argmax())
 
     def act_batch(
         self,
@@ -339,10 +350,13 @@ class Executor:
             raise ValueError(f"strategy.skill: unknown skill {skill!r}; known: {self.skills}")
         network = self._networks[skill]
         shape = getattr(network, "obs_shape", None)
+        lookahead = None
         if strategy is None:
             base = _Direction(None, None, self._all, None)
             rules: tuple[_Rule, ...] = ()
         else:
+            if strategy.lookahead is not None:
+                lookahead = compile_lookahead(strategy.lookahead, self.action_names)
             base = self._direction(
                 "strategy", strategy.action_bias, strategy.allowed_actions, strategy.epsilon
             )
@@ -354,6 +368,7 @@ class Executor:
             obs_shape=tuple(shape) if shape is not None else None,
             base=base,
             rules=rules,
+            lookahead=lookahead,
         )
 
     def _rule(self, index: int, rule: StrategyRule, strategy: Strategy) -> _Rule:

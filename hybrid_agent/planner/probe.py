@@ -6,7 +6,8 @@ model's context (where the server says: llama.cpp's ``/props``, vLLM's ``max_mod
 strategy call pinned to each, no retries); and, in the first dialect that works, one call per
 answer kind with its outcome, latency and tokens. Every call goes through :class:`LLMPlanner`
 itself, so what the probe reports is what the planner will do. ``hybrid-agent planner check``
-prints the report (:mod:`.check_command`).
+prints the report (:mod:`.check_command`, which also builds the inputs the calls send:
+:class:`ProbeInputs`, from an env the planner package does not import).
 """
 
 from __future__ import annotations
@@ -18,13 +19,19 @@ from urllib.parse import urlsplit, urlunsplit
 import httpx
 
 from hybrid_agent.config import PlannerSettings, redact
-from hybrid_agent.contracts import Dialect, EpisodeDigest, PlannerCall, PlanningContext
-from hybrid_agent.envs import describer_for, task_info
+from hybrid_agent.contracts import Dialect, EpisodeDigest, PlannerCall, PlanningContext, TaskInfo
 from hybrid_agent.planner.dialects import DIALECTS
 from hybrid_agent.planner.llm import LLMPlanner
 from hybrid_agent.planner.rules import RulesPlanner
 
-PROBE_ENV = "CartPole-v1"  # small features, two actions: the shortest prompts of any env
+
+@dataclass(frozen=True)
+class ProbeInputs:
+    """What the probe's calls send: a strategy context, a task and a digest of one env."""
+
+    ctx: PlanningContext
+    task: TaskInfo
+    digest: EpisodeDigest
 
 
 @dataclass
@@ -74,31 +81,9 @@ class ProbeReport:
         return out
 
 
-def probe_inputs() -> tuple[PlanningContext, Any, EpisodeDigest]:
-    """A strategy context, a task and a digest of :data:`PROBE_ENV`, as the planner gets them."""
-    task = task_info(PROBE_ENV)
-    describer = describer_for(PROBE_ENV)
-    ctx = PlanningContext(
-        env_id=PROBE_ENV,
-        event="episode_start",
-        features=dict.fromkeys(describer.feature_names, 0.0),
-        feature_ranges=describer.feature_ranges,
-        action_names=task.action_names,
-        recent_rewards=[1.0] * 16,
-    )
-    digest = EpisodeDigest(
-        env_id=PROBE_ENV,
-        episodes=2,
-        total_steps=40,
-        raw_returns=[20.0, 20.0],
-        lengths=[20, 20],
-        action_names=task.action_names,
-    )
-    return ctx, task, digest
-
-
-def probe(settings: PlannerSettings) -> ProbeReport:
-    """Probe ``settings``' endpoint (its ``dialect`` setting is ignored: each is tried)."""
+def probe(settings: PlannerSettings, inputs: ProbeInputs) -> ProbeReport:
+    """Probe ``settings``' endpoint with ``inputs`` (its ``dialect`` setting is ignored: each
+    is tried)."""
     report = ProbeReport(base_url=settings.base_url, model=settings.model)
     headers = {}
     if settings.api_key is not None:
@@ -112,7 +97,7 @@ def probe(settings: PlannerSettings) -> ProbeReport:
         report.n_ctx, report.n_ctx_source = _context_size(client, settings)
     if settings.context_tokens is not None:
         report.n_ctx, report.n_ctx_source = settings.context_tokens, "planner.context_tokens"
-    ctx, task, digest = probe_inputs()
+    ctx, task, digest = inputs.ctx, inputs.task, inputs.digest
     for dialect in DIALECTS:
         pinned = settings.model_copy(update={"dialect": dialect, "max_retries": 0})
         planner = LLMPlanner(settings=pinned, rules=RulesPlanner())

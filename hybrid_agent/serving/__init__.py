@@ -6,7 +6,12 @@
 - :mod:`~hybrid_agent.serving.episodes`: :class:`EpisodeRunner` plays requested episodes
   (agent + env + video) on threads and stores them;
 - :mod:`~hybrid_agent.serving.sessions`: :class:`SessionManager`, stepping sessions kept in
-  memory between requests.
+  memory between requests;
+- :mod:`~hybrid_agent.serving.acting`: how an act or step takes its session's lock, inline or
+  through the act batcher (:mod:`~hybrid_agent.serving.batching`);
+- :mod:`~hybrid_agent.serving.runtime`: :class:`ServiceRuntime`, the service's background work
+  (store, lease, recovery, runner, sessions, act batcher, job supervisor) started and stopped
+  as one.
 
 ``api/`` puts HTTP on top of these: routers, schemas, errors, middleware and the console.
 """
@@ -19,10 +24,11 @@ from hybrid_agent.serving.executors import (
     ResolvedModel,
     register_models,
 )
+from hybrid_agent.serving.runtime import ServiceRuntime
 from hybrid_agent.serving.sessions import (
     MAX_HISTORY,
-    ActOutcome,
     EpisodeOverError,
+    InvalidFeaturesError,
     Session,
     SessionLimitError,
     SessionManager,
@@ -32,14 +38,15 @@ from hybrid_agent.serving.sessions import (
 __all__ = [
     "MAX_HISTORY",
     "SERVING_MODE",
-    "ActOutcome",
     "EpisodeOverError",
     "EpisodeRequest",
     "EpisodeRunner",
     "ExecutorCache",
+    "InvalidFeaturesError",
     "ModelError",
     "NotRunHereError",
     "ResolvedModel",
+    "ServiceRuntime",
     "Session",
     "SessionLimitError",
     "SessionManager",

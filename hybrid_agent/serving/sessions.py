@@ -8,6 +8,12 @@ one session are serialised while different sessions act independently. Its plann
 the newest ``MAX_HISTORY`` strategy changes and calls (none are stored). A caller that must not
 block (an event loop) checks :attr:`Session.waits_on_io` first: an LLM planner in ``sync``
 mode waits on HTTP inside :meth:`Session.act` and :meth:`Session.step`.
+
+Each decision is the session's agent step's (:class:`~hybrid_agent.executor.step.AgentStep`):
+a server-side env's lookahead is tried on a copy of its game, as in an episode; a client-side
+env has none here (the decision says ``no_copy`` where a lookahead would have been tried). How
+an HTTP act takes the session's lock, alone or batched with other sessions' acts, is
+``serving/acting.py``'s.
 """
 
 from __future__ import annotations
@@ -23,10 +29,10 @@ import numpy as np
 
 from hybrid_agent.agent import HybridAgent
 from hybrid_agent.config import Settings
-from hybrid_agent.contracts import PlannerCall, PlannerOptions, Strategy
+from hybrid_agent.contracts import PlannerCall, PlannerOptions
 from hybrid_agent.envs import env_family, make_env
-from hybrid_agent.executor.executor import ActResult
-from hybrid_agent.planning import Measure, PlannedStep, PlanningLoop
+from hybrid_agent.executor.step import AgentStep, Decision, PreparedStep
+from hybrid_agent.planning import Measure, PlanningLoop
 from hybrid_agent.serving.agents import close_agent, served_agent
 from hybrid_agent.serving.executors import ResolvedModel
 from hybrid_agent.store.rows import new_id
@@ -38,23 +44,17 @@ class SessionLimitError(RuntimeError):
     """Too many open sessions."""
 
 
+class InvalidFeaturesError(ValueError):
+    """An act's features name what this env's describer does not have."""
+
+
 class EpisodeOverError(RuntimeError):
     """``step`` on a server-side env whose episode has ended (reset it first)."""
 
 
 @dataclass
-class ActOutcome:
-    """What one act or step decided, with the strategy that was in force."""
-
-    result: ActResult
-    step: int
-    strategy: Strategy | None
-    strategy_source: str | None
-
-
-@dataclass
 class StepOutcome:
-    decision: ActOutcome
+    decision: Decision
     action: int  # the action taken: the executor's, or the caller's override
     reward: float
     terminated: bool
@@ -74,6 +74,7 @@ class Session:
     env: gym.Env[Any, Any] | None
     seed: int
     loop: PlanningLoop
+    decider: AgentStep  # decides every act and step, over `loop`
     created_at: float = field(default_factory=time.time)
     last_used: float = field(default_factory=time.monotonic)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -113,10 +114,10 @@ class Session:
         self.episode_return = 0.0
         self.done = False
         if self.env is None:
-            self.loop.begin()
+            self.decider.begin()
             return
         self.obs, info = self.env.reset(seed=self.seed if seed is None else seed)
-        self.loop.begin(info, env=self.env, obs=self.obs)
+        self.decider.begin(env=self.env, obs=self.obs, info=info)
 
     def act(
         self,
@@ -126,20 +127,17 @@ class Session:
         lives: int | None = None,
         episode_start: bool = False,
         features: dict[str, float] | None = None,
-    ) -> ActOutcome:
+    ) -> Decision:
         """Decide for an observation of the caller's env (``reward``: for the last action).
 
         ``features``: the describer's features of this observation, measured by the caller
         (a client-side Atari env has no emulator here to read); strategies' rules use them
-        and so does the planner. ValueError names an unknown feature.
+        and so does the planner. InvalidFeaturesError names an unknown feature.
         """
-        planned = self.begin_act(
+        self.observe(
             obs, reward=reward, lives=lives, episode_start=episode_start, features=features
         )
-        result = self.agent.executor.act(
-            obs, planned.strategy, explore=self.agent.explore, features=planned.features
-        )
-        return self.end_act(planned, result)
+        return self.answered(self.decider.decide(obs))
 
     def begin_act(
         self,
@@ -149,15 +147,33 @@ class Session:
         lives: int | None = None,
         episode_start: bool = False,
         features: dict[str, float] | None = None,
-    ) -> PlannedStep:
-        """:meth:`act` up to the executor's decision: the planning step for ``obs``. Who calls
-        it decides with ``self.agent.executor`` (alone, or batched with other sessions' acts:
-        the act batcher) and then calls :meth:`end_act`, all under ``self.lock``."""
+    ) -> PreparedStep:
+        """:meth:`act` up to the forward: the step planned and ``obs`` checked. Who calls it
+        runs the forward (alone, or batched with other sessions' acts), then
+        ``self.decider.conclude`` and :meth:`answered`, all under ``self.lock``."""
+        self.observe(
+            obs, reward=reward, lives=lives, episode_start=episode_start, features=features
+        )
+        return self.decider.prepare(obs)
+
+    def observe(
+        self,
+        obs: np.ndarray,
+        *,
+        reward: float | None = None,
+        lives: int | None = None,
+        episode_start: bool = False,
+        features: dict[str, float] | None = None,
+    ) -> None:
+        """What the caller reports with an observation of its env (see :meth:`act`)."""
         if features is not None:  # before anything changes: a refused act changes nothing
-            self.loop.check_features(features)
+            try:
+                self.loop.check_features(features)
+            except ValueError as error:
+                raise InvalidFeaturesError(str(error)) from None
         if episode_start and self.step_count > 0:
             self.start_episode()
-        self.loop.observe(
+        self.decider.observe(
             obs,
             reward=reward,
             info={"lives": lives} if lives is not None else None,
@@ -165,12 +181,11 @@ class Session:
         )
         if reward is not None:
             self.episode_return += float(reward)
-        return self.loop.before_step()
 
-    def end_act(self, planned: PlannedStep, result: ActResult) -> ActOutcome:
-        """The rest of :meth:`act` once the executor decided ``result`` for ``planned``."""
-        self.loop.taken(result.action)
-        return ActOutcome(result, planned.step, planned.strategy, planned.source)
+    def answered(self, decision: Decision) -> Decision:
+        """The rest of :meth:`act` once ``decision`` was made: the caller is told its action."""
+        self.decider.taken(decision.action)
+        return decision
 
     def step(self, action: int | None = None) -> StepOutcome:
         """Act on the server env (``action`` overrides the executor's choice) and step it."""
@@ -178,10 +193,10 @@ class Session:
             raise EpisodeOverError("this session has no server-side env; use act")
         if self.done:
             raise EpisodeOverError("the episode has ended; reset the session to play again")
-        decision = self._decide(self.obs)
-        chosen = decision.result.action if action is None else action
+        decision = self.decider.decide(self.obs)
+        chosen = decision.action if action is None else action
         self.obs, reward, terminated, truncated, info = self.env.step(chosen)
-        raw = self.loop.after_step(chosen, float(reward), info, obs=self.obs)
+        raw = self.decider.after_step(chosen, float(reward), info, obs=self.obs)
         self.episode_return += raw
         self.done = bool(terminated or truncated)
         return StepOutcome(
@@ -196,17 +211,10 @@ class Session:
         )
 
     def close(self) -> None:
-        self.loop.finish()
+        self.decider.finish()
         if self.env is not None:
             self.env.close()
         close_agent(self.agent)
-
-    def _decide(self, obs: np.ndarray) -> ActOutcome:
-        planned = self.loop.before_step()
-        result = self.agent.executor.act(
-            obs, planned.strategy, explore=self.agent.explore, features=planned.features
-        )
-        return ActOutcome(result, planned.step, planned.strategy, planned.source)
 
 
 def _measure(planned: bool, env: gym.Env[Any, Any] | None, env_id: str) -> Measure:
@@ -259,7 +267,15 @@ class SessionManager:
         loop = agent.loop(
             measure=_measure(options is not None, env, model.env_id), keep=MAX_HISTORY
         )
-        session = Session(id=new_id(), model=model, agent=agent, env=env, seed=seed, loop=loop)
+        session = Session(
+            id=new_id(),
+            model=model,
+            agent=agent,
+            env=env,
+            seed=seed,
+            loop=loop,
+            decider=agent.step(loop),
+        )
         session.start_episode()
         with self._lock:
             self._sessions[session.id] = session

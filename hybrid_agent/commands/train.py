@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hybrid_agent.training import job_command
+from hybrid_agent.commands import job as job_command
 
 if TYPE_CHECKING:
     from hybrid_agent.executor.config import DQNConfig
@@ -41,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override one config field (JSON value), e.g. --set learning_rate=1e-4",
+        help="override one config field (JSON value), flat or grouped, e.g. --set "
+        "learning_rate=1e-4 or --set optimisation.learning_rate=1e-4",
     )
     parser.add_argument(
         "--env",
@@ -158,8 +159,6 @@ def resolve(args: argparse.Namespace) -> tuple[DQNConfig, str, str, dict[str, An
     preset = args.preset or file_preset or by_env
     values: dict[str, Any] = {"preset": preset, **file_values}
     config = load_config(values, **parse_assignments(args.assignments))
-    if config.train_lookahead:  # a plain run has no planner: it would never look ahead
-        raise ValueError("train_lookahead needs a planner's strategies: add --strategy rules")
     # The preset's env overrides (e.g. Video Pinball without nudges) when training its own env.
     env_overrides = (
         dict(PRESET_ENV_OVERRIDES.get(preset, {})) if env_id == PRESET_ENVS.get(preset) else {}

@@ -8,6 +8,7 @@ import sys
 from typing import Any
 
 HELP = "LLM planner tools: `planner check` probes an OpenAI-compatible endpoint."
+PROBE_ENV = "CartPole-v1"  # small features, two actions: the shortest prompts of any env
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,12 +48,39 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"planner check: {e}", file=sys.stderr)
         return 2
-    report = probe(settings)
+    report = probe(settings, probe_inputs())
     if args.json:
         print(json.dumps(_as_json(report)))
     else:
         print(_text(report))
     return 0 if report.problem is None and report.dialect is not None else 1
+
+
+def probe_inputs() -> Any:
+    """The probe's inputs (``ProbeInputs``) for :data:`PROBE_ENV`, as the planner gets them."""
+    from hybrid_agent.contracts import EpisodeDigest, PlanningContext
+    from hybrid_agent.envs import describer_for, task_info
+    from hybrid_agent.planner.probe import ProbeInputs
+
+    task = task_info(PROBE_ENV)
+    describer = describer_for(PROBE_ENV)
+    ctx = PlanningContext(
+        env_id=PROBE_ENV,
+        event="episode_start",
+        features=dict.fromkeys(describer.feature_names, 0.0),
+        feature_ranges=describer.feature_ranges,
+        action_names=task.action_names,
+        recent_rewards=[1.0] * 16,
+    )
+    digest = EpisodeDigest(
+        env_id=PROBE_ENV,
+        episodes=2,
+        total_steps=40,
+        raw_returns=[20.0, 20.0],
+        lengths=[20, 20],
+        action_names=task.action_names,
+    )
+    return ProbeInputs(ctx=ctx, task=task, digest=digest)
 
 
 def _as_json(report: Any) -> dict[str, Any]:

@@ -1,22 +1,21 @@
 """`ActBatcher`: one forward pass for the act requests of many callers of the same network.
 
-Dynamic batching as inference servers do it, in front of `Executor` (executor.py). A caller
-(a thread, or a coroutine through `act`) hands `submit` its own executor and the arguments of
-`Executor.act`, and gets a `concurrent.futures.Future` of the very `ActResult` that
-`executor.act` would have returned:
+Dynamic batching as inference servers do it. The service owns the queue and the admission;
+the executor offers the batched forward (`executor.forward`) and the agent step the two halves
+of a decision around it (`AgentStep.prepare` / `AgentStep.conclude`,
+`hybrid_agent/executor/step.py`). A caller (a session's act request) prepares its step, hands
+`submit` the row (network and observation) and a `finish` callable, and gets a
+`concurrent.futures.Future` of what `finish(q)` returns:
 
-- `submit` runs `executor.prepare` in the caller's thread (strategy compiled and cached,
-  observation copied and checked against its network's shape; no forward) and queues the request.
-  Anything wrong with the request fails its future, never the batcher nor other requests.
 - One worker thread takes the oldest queued request and, with it, the requests queued for the
   same network object, observation shape and dtype (sessions of one model share the network),
   oldest first, at most `max_batch`. It stacks them, runs ONE `forward` (under
-  `torch.inference_mode`), then calls each request's `executor.decide` on its row: the same
-  code as `Executor.act`, drawing from that request's own executor's RNG. So grouping changes
-  no draw: an executor's requests are decided in the order they were submitted (a request is
-  held back while an older one of the same executor waits in another group), and different
-  executors share no RNG. Only the float rounding of a batched matmul differs from a forward of
-  one (about 1e-7 relative, measured on the presets' networks).
+  `torch.inference_mode`), then calls each request's `finish` on its row: the agent step's
+  `conclude`, drawing from that session's own executor's RNG. So grouping changes no draw: a
+  caller's requests are finished in the order they were submitted (a request is held back
+  while an older one of the same caller waits in another group), and different callers share
+  no RNG. Only the float rounding of a batched matmul differs from a forward of one (about
+  1e-7 relative, measured on the presets' networks).
 - When to run a group: at once when it holds `max_batch` requests, and never later than
   `window_s` after its oldest request arrived (so a request that waited while the worker was
   busy goes with the next forward, and `window_s = 0` batches only what is already queued).
@@ -26,46 +25,45 @@ Dynamic batching as inference servers do it, in front of `Executor` (executor.py
   forward as soon as the last of them is back.
 - A caller that is alone may skip the batcher: `claim_inline` says whether nothing is queued,
   held or being served and no *other* caller of the same network asked within `alone_s`; then
-  the caller runs `executor.act` itself. A lone client thus pays no hand-off to the worker
+  the caller decides its step inline. A lone client thus pays no hand-off to the worker
   thread (measured: 0.76x the unbatched req/s on Video Pinball at one client over HTTP), while
   two or more active callers go through the batcher as before.
 - If the stacked forward raises, each request of the group is run alone, so only a request
-  whose own forward fails gets the error.
-- The queue is bounded (`max_queue`): `submit` raises `QueueFullError` (the service's 429).
-  `close()` fails the queued futures with `BatcherClosedError`, lets the batch in flight finish
-  and joins the worker.
+  whose own forward fails gets the error; an error of `finish` fails only its own request.
+- The queue is bounded (`max_queue`): `submit` raises `QueueFullError`, which the web layer
+  answers with 429. `close()` fails the queued futures with `BatcherClosedError`, lets the
+  batch in flight finish and joins the worker.
 
-An executor is not thread-safe. While its requests are pending, the worker draws from its RNG
-(`decide`) and its caller may only submit more (`prepare` touches the strategy cache alone),
-not call its `act` (a session holds its lock until the answer comes). The worker is a daemon
-thread that lives until `close()` (or the end of a `with` block).
+An executor is not thread-safe. While a caller's requests are pending, the worker draws from
+its executor's RNG (`finish`), so the caller must not act otherwise meanwhile (a session holds
+its lock until the answer comes). The worker is a daemon thread that lives until `close()` (or
+the end of a `with` block).
 """
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Hashable, Iterator, Mapping
+from collections.abc import Callable, Hashable, Iterator
 from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TypeVar
 
 import numpy as np
 import numpy.typing as npt
 from torch import nn
 
-from hybrid_agent.contracts import Strategy
-from hybrid_agent.executor.executor import ActResult, PreparedAct, forward
+from hybrid_agent.executor.executor import forward
 
 log = logging.getLogger(__name__)
 MAX_BATCH_LIMIT = 1024
 MAX_WINDOW_S = 0.05
 MAX_ALONE_S = 1.0
 _Key = tuple[int, tuple[int, ...], str]  # id(network), obs shape, obs dtype
+T = TypeVar("T")
 
 
 class QueueFullError(RuntimeError):
@@ -76,32 +74,15 @@ class BatcherClosedError(RuntimeError):
     """The batcher was closed before the request was served."""
 
 
-class BatchedActor(Protocol):
-    """What the batcher needs from an executor: `act` split around its forward pass."""
-
-    def prepare(self, obs: npt.ArrayLike, strategy: Strategy | None = None) -> PreparedAct: ...
-
-    def decide(
-        self,
-        prepared: PreparedAct,
-        q: np.ndarray,
-        explore: float | None = None,
-        *,
-        temperature: float | None = None,
-        features: Mapping[str, float] | None = None,
-    ) -> ActResult: ...
-
-
 @dataclass(slots=True)
 class _Request:
-    actor: BatchedActor
-    prepared: PreparedAct
-    explore: float | None
-    temperature: float | None
-    features: Mapping[str, float] | None
+    caller: int  # id() of the caller: its requests are finished in the order submitted
+    network: nn.Module
+    obs: np.ndarray
+    finish: Callable[[np.ndarray], object]
     key: _Key
     arrived: float
-    future: Future[ActResult] = field(default_factory=Future)
+    future: Future[object] = field(default_factory=Future)
 
 
 class Returners:
@@ -203,28 +184,20 @@ class ActBatcher:
 
     def submit(
         self,
-        executor: BatchedActor,
+        caller: object,
+        network: nn.Module,
         obs: npt.ArrayLike,
-        strategy: Strategy | None = None,
-        explore: float | None = None,
-        *,
-        temperature: float | None = None,
-        features: Mapping[str, float] | None = None,
-    ) -> Future[ActResult]:
-        """Queue one `executor.act(obs, strategy, explore, ...)`; its future holds the result
-        or the request's own error. Raises only `QueueFullError` or `BatcherClosedError`."""
+        finish: Callable[[np.ndarray], T],
+    ) -> Future[T]:
+        """Queue one row of a forward of ``network``: its future holds ``finish(q)`` (``q``:
+        the row's raw Q-values), run on the worker thread, or the request's own error.
+        ``caller`` is who asks (an agent step): its requests are finished in the order they
+        were submitted. Raises only `QueueFullError` or `BatcherClosedError`."""
         if self._closed:  # checked again under the lock; this spares a closed batcher the copy
             raise BatcherClosedError("act batcher: closed; no more requests are served")
-        try:
-            # A copy: the caller may reuse its buffer (vector envs do) before the forward.
-            prepared = executor.prepare(np.array(obs), strategy)
-        except Exception as error:
-            failed: Future[ActResult] = Future()
-            failed.set_exception(error)
-            return failed
-        array = prepared.obs
-        key = (id(prepared.network), array.shape, array.dtype.str)
-        request = _Request(executor, prepared, explore, temperature, features, key, 0.0)
+        array = np.array(obs)  # a copy: the caller may reuse its buffer before the forward
+        key = (id(network), array.shape, array.dtype.str)
+        request = _Request(id(caller), network, array, finish, key, 0.0)
         with self._cond:
             if self._closed:
                 raise BatcherClosedError("act batcher: closed; no more requests are served")
@@ -232,42 +205,25 @@ class ActBatcher:
             request.arrived = time.monotonic()
             self._queue.append(request)
             self._counts[key] = self._counts.get(key, 0) + 1
-            self._returners.returned(id(executor))
-            self._activity.asked(id(executor), key[0], request.arrived)
+            self._returners.returned(request.caller)
+            self._activity.asked(request.caller, key[0], request.arrived)
             self._cond.notify()
-        return request.future
+        return request.future  # type: ignore[return-value]
 
-    async def act(
-        self,
-        executor: BatchedActor,
-        obs: npt.ArrayLike,
-        strategy: Strategy | None = None,
-        explore: float | None = None,
-        *,
-        temperature: float | None = None,
-        features: Mapping[str, float] | None = None,
-    ) -> ActResult:
-        """`submit` awaited from an event loop: the forward runs on the worker, not the loop.
-        Cancelling the awaiting task drops the request if it has not been taken yet."""
-        future = self.submit(
-            executor, obs, strategy, explore, temperature=temperature, features=features
-        )
-        return await asyncio.wrap_future(future)
-
-    def claim_inline(self, executor: BatchedActor, network: nn.Module) -> bool:
-        """Whether `executor`'s caller should run this act's forward itself (`executor.act`)
-        instead of submitting it: the batcher is open, not held, has nothing queued or in
-        flight, and no other caller of `network` asked within `alone_s`. Counts as this
-        caller asking (a caller that acts inline is still seen by the others). Advisory: an
-        inline act gives the answer a batched one would, so a race costs only the batch."""
+    def claim_inline(self, caller: object, network: nn.Module) -> bool:
+        """Whether ``caller`` should run this act's forward itself instead of submitting it:
+        the batcher is open, not held, has nothing queued or in flight, and no other caller of
+        `network` asked within `alone_s`. Counts as this caller asking (a caller that acts
+        inline is still seen by the others). Advisory: an inline act gives the answer a
+        batched one would, so a race costs only the batch."""
         with self._cond:
             now = time.monotonic()
             alone = (
                 self.alone_s > 0.0
                 and not (self._closed or self._holds or self._queue or self._serving)
-                and self._activity.alone(id(executor), id(network), now)
+                and self._activity.alone(id(caller), id(network), now)
             )
-            self._activity.asked(id(executor), id(network), now)
+            self._activity.asked(id(caller), id(network), now)
             return alone
 
     def ensure_room(self) -> None:
@@ -368,7 +324,7 @@ class ActBatcher:
         kept: deque[_Request] = deque()
         blocked: set[int] = set()
         for request in self._queue:
-            caller = id(request.actor)
+            caller = request.caller
             if request.key == key and len(batch) < self.max_batch and caller not in blocked:
                 batch.append(request)
             else:
@@ -384,7 +340,7 @@ class ActBatcher:
 
     def _serve(self, batch: list[_Request]) -> None:
         live = [r for r in batch if r.future.set_running_or_notify_cancel()]
-        outcomes: list[ActResult | BaseException] = []
+        outcomes: list[object] = []
         try:
             if live:
                 started = time.perf_counter()
@@ -392,7 +348,7 @@ class ActBatcher:
                 seconds = time.perf_counter() - started
                 for request, row in zip(live, rows, strict=True):
                     outcomes.append(
-                        row if isinstance(row, BaseException) else _decide(request, row)
+                        row if isinstance(row, BaseException) else _finish(request, row)
                     )
                 if self._on_batch is not None:
                     self._on_batch(len(live), seconds)
@@ -404,7 +360,7 @@ class ActBatcher:
             # mistaken for one still expected.
             now = time.monotonic()
             for request in batch:
-                self._returners.answered(id(request.actor), request.key, now)
+                self._returners.answered(request.caller, request.key, now)
             self._serving = False  # likewise: a lone caller back at once may act inline
         for request, outcome in zip(live, outcomes, strict=True):
             if isinstance(outcome, BaseException):
@@ -416,9 +372,9 @@ class ActBatcher:
 def _forward_rows(live: list[_Request]) -> list[np.ndarray | BaseException]:
     """Each request's Q-values from one forward of the stacked batch; if that raises, from a
     forward of each alone, so that only the requests whose own forward fails get an error."""
-    network: nn.Module = live[0].prepared.network
+    network: nn.Module = live[0].network
     try:
-        q = forward(network, np.stack([r.prepared.obs for r in live]))
+        q = forward(network, np.stack([r.obs for r in live]))
         if q.shape[0] != len(live):
             raise ValueError(f"network: returned {q.shape[0]} rows for a batch of {len(live)}")
         return list(q)
@@ -428,20 +384,14 @@ def _forward_rows(live: list[_Request]) -> list[np.ndarray | BaseException]:
     rows: list[np.ndarray | BaseException] = []
     for request in live:
         try:
-            rows.append(forward(network, request.prepared.obs[np.newaxis])[0])
+            rows.append(forward(network, request.obs[np.newaxis])[0])
         except Exception as error:
             rows.append(error)
     return rows
 
 
-def _decide(request: _Request, q: np.ndarray) -> ActResult | BaseException:
+def _finish(request: _Request, q: np.ndarray) -> object:
     try:
-        return request.actor.decide(
-            request.prepared,
-            q,
-            request.explore,
-            temperature=request.temperature,
-            features=request.features,
-        )
+        return request.finish(q)
     except Exception as error:
         return error

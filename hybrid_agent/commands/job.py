@@ -1,7 +1,7 @@
 """``hybrid-agent train --curriculum FILE|planner --backend local|ray --strategy rules|llm``: a
 job from the CLI.
 
-``train_command`` hands over to :func:`run` when one of these is given (see :func:`wanted`). The
+``commands.train`` hands over to :func:`run` when one of these is given (see :func:`wanted`). The
 job goes through the same store, supervisor, worker and curriculum runner as a job submitted
 over HTTP, so it is listed by the service, resumable, and registers its model on success.
 Ctrl-C asks the job to cancel (it stops at a checkpoint); a second Ctrl-C leaves it running.
@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--strategy",
         choices=("rules", "llm"),
         help="A planner's strategies direct the executor in training (the jobs' `strategy`, "
-        "sync): what the guide margin and train_lookahead learn from.",
+        "sync): what the guide margin learns from.",
     )
     group.add_argument("--model-name", help="Name in the model registry (default job-<id>).")
 
@@ -55,11 +55,12 @@ def spec_from_args(args: argparse.Namespace) -> dict[str, Any]:
     from hybrid_agent.contracts import DEFAULT_TOTAL_STEPS
     from hybrid_agent.envs import env_family
     from hybrid_agent.executor import PRESET_ENVS, parse_assignments
-    from hybrid_agent.executor.config import read_config_file
+    from hybrid_agent.executor.config import merge_values, read_config_file
 
     config = read_config_file(args.config) if args.config is not None else {}
     preset = args.preset or config.pop("preset", None)
-    config.update(parse_assignments(args.assignments))
+    # Layered field by field (a file's `[replay]` table and a `--set buffer_size=...` meet).
+    config = merge_values(config, parse_assignments(args.assignments))
     env_id = args.env or PRESET_ENVS.get(preset or "")
     if env_id is None:
         raise ValueError("--env: give an env id or a --preset")
