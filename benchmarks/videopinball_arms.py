@@ -99,12 +99,6 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         action="store_false",
         help="planned arms without the planner's lookahead on a copy of the game",
     )
-    p.add_argument(
-        "--lookahead-values",
-        action="store_true",
-        help="let the executor's values of the states the copy's plans end in choose among the "
-        "plans that keep every life (HybridAgent(lookahead_values=True))",
-    )
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="results JSON (merged)")
     p.add_argument(
@@ -179,7 +173,6 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
             cadence=Cadence(every_n=args.every_n, mode="sync"),
             explore=args.epsilon,
             executor_guided_by=told,
-            lookahead_values=args.lookahead_values,
         )
         returns, lengths = [], []
         for i in range(args.games):
@@ -205,7 +198,6 @@ def play_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
         "flip_eta": planner.flip_eta if planner is not None else None,
         "zone_epsilon": planner.zone_epsilon if planner is not None else None,
         "lookahead": planner.lookahead if planner is not None else None,
-        "lookahead_values": args.lookahead_values if planner is not None else None,
         "lookahead_stats": looked or None,
         **{k: v for k, v in describe(returns).items() if k != "n"},
         "mean_length": sum(lengths) / len(lengths),
