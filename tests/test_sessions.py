@@ -12,7 +12,7 @@ import torch
 from hybrid_agent.config import Settings
 from hybrid_agent.contracts import PlannerCall, PlannerOptions
 from hybrid_agent.executor import build_q_network, get_preset
-from hybrid_agent.serving import MAX_HISTORY, ResolvedModel, SessionManager
+from hybrid_agent.serving import MAX_HISTORY, ActInput, ResolvedModel, SessionManager
 
 OBS = np.zeros(4, dtype=np.float32)
 SYNC_EVERY_STEP = PlannerOptions(kind="rules", mode="sync", every_n=1)
@@ -51,7 +51,7 @@ def test_session_planning_history_stays_bounded(sessions: SessionManager) -> Non
         on_call=calls.append,
     )
     for _ in range(3 * MAX_HISTORY):
-        session.act(OBS)
+        session.act(ActInput(OBS))
     assert len(calls) == 3 * MAX_HISTORY  # asked at every step
     assert len(session.loop.calls) <= 2 * MAX_HISTORY
     assert len(session.loop.strategies) <= 2 * MAX_HISTORY
@@ -68,13 +68,13 @@ def test_client_lives_and_rewards_reach_the_planner(sessions: SessionManager) ->
         explore=None,
         on_call=calls.append,
     )
-    session.act(OBS, lives=3)
-    session.act(OBS, reward=1.0, lives=3)
+    session.act(ActInput(OBS, lives=3))
+    session.act(ActInput(OBS, reward=1.0, lives=3))
     assert [c.requested_at_step for c in calls] == [0]
-    session.act(OBS, reward=2.0, lives=2)  # a life lost: asked again at once
+    session.act(ActInput(OBS, reward=2.0, lives=2))  # a life lost: asked again at once
     assert [c.requested_at_step for c in calls] == [0, 2]
     assert session.episode_return == 3.0 and session.step_count == 3
-    session.act(OBS, episode_start=True)  # a new episode starts over
+    session.act(ActInput(OBS, episode_start=True))  # a new episode starts over
     assert session.step_count == 1 and session.episode_return == 0.0
     assert [c.requested_at_step for c in calls] == [0, 2, 0]
 
@@ -83,9 +83,9 @@ def test_unknown_client_features_change_nothing(sessions: SessionManager) -> Non
     session = sessions.open(
         model=cartpole_model(), options=None, client_env=True, seed=0, explore=None
     )
-    session.act(OBS)
+    session.act(ActInput(OBS))
     with pytest.raises(ValueError, match="ball_z"):
-        session.act(OBS, episode_start=True, features={"ball_z": 1.0})
+        session.act(ActInput(OBS, episode_start=True, features={"ball_z": 1.0}))
     assert session.step_count == 1  # the refused act did not start a new episode
 
 

@@ -42,6 +42,7 @@ from api.schemas import (
 from api.validation import check_env_id, parse_observation
 from hybrid_agent.executor.step import Decision as Decided
 from hybrid_agent.serving import (
+    ActInput,
     EpisodeOverError,
     InvalidFeaturesError,
     ModelError,
@@ -165,7 +166,7 @@ def get_session(session_id: SessionId, sessions: SessionsDep) -> SessionPublic:
     return _public(_session(sessions, session_id), sessions)
 
 
-def _act_request(session_id: str, raw_body: bytes, state: Any) -> tuple[Session, acting.ActInput]:
+def _act_request(session_id: str, raw_body: bytes, state: Any) -> tuple[Session, ActInput]:
     """The session and the validated act of an act request's body."""
     try:
         body = ActRequest.model_validate_json(raw_body)
@@ -178,7 +179,7 @@ def _act_request(session_id: str, raw_body: bytes, state: Any) -> tuple[Session,
     obs = parse_observation(
         body.observation, body.observation_b64, shape=model.obs_shape, dtype=model.obs_dtype
     )
-    given = acting.ActInput(
+    given = ActInput(
         obs,
         reward=body.reward,
         lives=body.lives,

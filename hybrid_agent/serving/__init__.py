@@ -27,6 +27,7 @@ from hybrid_agent.serving.executors import (
 from hybrid_agent.serving.runtime import ServiceRuntime
 from hybrid_agent.serving.sessions import (
     MAX_HISTORY,
+    ActInput,
     EpisodeOverError,
     InvalidFeaturesError,
     Session,
@@ -38,6 +39,7 @@ from hybrid_agent.serving.sessions import (
 __all__ = [
     "MAX_HISTORY",
     "SERVING_MODE",
+    "ActInput",
     "EpisodeOverError",
     "EpisodeRequest",
     "EpisodeRunner",

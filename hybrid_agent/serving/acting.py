@@ -26,22 +26,9 @@ from __future__ import annotations
 import asyncio
 from dataclasses import dataclass
 
-import numpy as np
-
 from hybrid_agent.executor.step import Decision
 from hybrid_agent.serving.batching import ActBatcher
-from hybrid_agent.serving.sessions import Session, StepOutcome
-
-
-@dataclass(frozen=True, slots=True)
-class ActInput:
-    """One act request: an observation of the caller's env and what it reports with it."""
-
-    obs: np.ndarray
-    reward: float | None = None  # the game's reward for the last action
-    lives: int | None = None
-    episode_start: bool = False
-    features: dict[str, float] | None = None
+from hybrid_agent.serving.sessions import ActInput, Session, StepOutcome
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,7 +40,7 @@ class Acted:
 def act_now(session: Session, given: ActInput) -> Decision:
     """One act with its forward on this thread, under the session's lock."""
     with session.lock:
-        return _act(session, given)
+        return session.act(given)
 
 
 async def act(session: Session, given: ActInput, batcher: ActBatcher | None) -> Acted:
@@ -67,18 +54,12 @@ async def act(session: Session, given: ActInput, batcher: ActBatcher | None) -> 
     executor = session.agent.executor
     if batcher.claim_inline(session.decider, executor.networks[executor.default]):
         try:
-            return Acted(_act(session, given), True)
+            return Acted(session.act(given), True)
         finally:
             session.lock.release()
     try:
         batcher.ensure_room()  # before the step begins: a refusal leaves the session as it was
-        prepared = session.begin_act(
-            given.obs,
-            reward=given.reward,
-            lives=given.lives,
-            episode_start=given.episode_start,
-            features=given.features,
-        )
+        prepared = session.begin_act(given)
         future = batcher.submit(
             session.decider,
             prepared.act.network,
@@ -115,13 +96,3 @@ async def step(session: Session, action: int | None) -> StepOutcome:
 def _step_now(session: Session, action: int | None) -> StepOutcome:
     with session.lock:
         return session.step(action)
-
-
-def _act(session: Session, given: ActInput) -> Decision:
-    return session.act(
-        given.obs,
-        reward=given.reward,
-        lives=given.lives,
-        episode_start=given.episode_start,
-        features=given.features,
-    )

@@ -52,6 +52,21 @@ class EpisodeOverError(RuntimeError):
     """``step`` on a server-side env whose episode has ended (reset it first)."""
 
 
+@dataclass(frozen=True, slots=True)
+class ActInput:
+    """One act: an observation of the caller's env and what the caller reports with it.
+
+    ``features``: the describer's features of this observation, measured by the caller (a
+    client-side Atari env has no emulator here to read); strategies' rules use them and so
+    does the planner."""
+
+    obs: np.ndarray
+    reward: float | None = None  # the game's reward for the last action
+    lives: int | None = None
+    episode_start: bool = False
+    features: dict[str, float] | None = None
+
+
 @dataclass
 class StepOutcome:
     decision: Decision
@@ -119,68 +134,36 @@ class Session:
         self.obs, info = self.env.reset(seed=self.seed if seed is None else seed)
         self.decider.begin(env=self.env, obs=self.obs, info=info)
 
-    def act(
-        self,
-        obs: np.ndarray,
-        *,
-        reward: float | None = None,
-        lives: int | None = None,
-        episode_start: bool = False,
-        features: dict[str, float] | None = None,
-    ) -> Decision:
-        """Decide for an observation of the caller's env (``reward``: for the last action).
+    def act(self, given: ActInput) -> Decision:
+        """Decide for an observation of the caller's env (see :class:`ActInput`)."""
+        self.observe(given)
+        return self.answered(self.decider.decide(given.obs))
 
-        ``features``: the describer's features of this observation, measured by the caller
-        (a client-side Atari env has no emulator here to read); strategies' rules use them
-        and so does the planner. InvalidFeaturesError names an unknown feature.
-        """
-        self.observe(
-            obs, reward=reward, lives=lives, episode_start=episode_start, features=features
-        )
-        return self.answered(self.decider.decide(obs))
-
-    def begin_act(
-        self,
-        obs: np.ndarray,
-        *,
-        reward: float | None = None,
-        lives: int | None = None,
-        episode_start: bool = False,
-        features: dict[str, float] | None = None,
-    ) -> PreparedStep:
-        """:meth:`act` up to the forward: the step planned and ``obs`` checked. Who calls it
-        runs the forward (alone, or batched with other sessions' acts), then
+    def begin_act(self, given: ActInput) -> PreparedStep:
+        """:meth:`act` up to the forward: the step planned and its observation checked. Who
+        calls it runs the forward (alone, or batched with other sessions' acts), then
         ``self.decider.conclude`` and :meth:`answered`, all under ``self.lock``."""
-        self.observe(
-            obs, reward=reward, lives=lives, episode_start=episode_start, features=features
-        )
-        return self.decider.prepare(obs)
+        self.observe(given)
+        return self.decider.prepare(given.obs)
 
-    def observe(
-        self,
-        obs: np.ndarray,
-        *,
-        reward: float | None = None,
-        lives: int | None = None,
-        episode_start: bool = False,
-        features: dict[str, float] | None = None,
-    ) -> None:
-        """What the caller reports with an observation of its env (see :meth:`act`)."""
-        if features is not None:  # before anything changes: a refused act changes nothing
+    def observe(self, given: ActInput) -> None:
+        """What the caller reports with an observation of its env. InvalidFeaturesError names
+        a feature this env's describer does not have; nothing changes then."""
+        if given.features is not None:
             try:
-                self.loop.check_features(features)
+                self.loop.check_features(given.features)
             except ValueError as error:
                 raise InvalidFeaturesError(str(error)) from None
-        if episode_start and self.step_count > 0:
+        if given.episode_start and self.step_count > 0:
             self.start_episode()
         self.decider.observe(
-            obs,
-            reward=reward,
-            info={"lives": lives} if lives is not None else None,
-            features=features,
+            given.obs,
+            reward=given.reward,
+            info={"lives": given.lives} if given.lives is not None else None,
+            features=given.features,
         )
-        if reward is not None:
-            self.episode_return += float(reward)
+        if given.reward is not None:
+            self.episode_return += float(given.reward)
 
     def answered(self, decision: Decision) -> Decision:
         """The rest of :meth:`act` once ``decision`` was made: the caller is told its action."""
