@@ -9,13 +9,13 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test lint chromium firefox postgresql llm-server clean
+.PHONY: install run test lint docs chromium firefox postgresql llm-server clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ".[dev,postgres,bench,tensorboard,ray]"
+	$(PY) -m pip install -q -e ".[dev,postgres,bench,tensorboard,ray,docs]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -28,6 +28,11 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy hybrid_agent api
 	$(VENV)/bin/lint-imports --no-cache --no-logo
+
+# The documentation site (mkdocs.yml, docs/), built strictly: a broken link or anchor, or a page
+# missing from the nav, fails it. Output in site/ (git-ignored); `mkdocs serve` previews it.
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet --site-dir site
 
 # The HTML-report and console tests render in headless Chromium (Debian's package): installed
 # when missing and we are root; otherwise nothing (those tests skip, saying how to install it).
@@ -58,8 +63,8 @@ llm-server: $(STAMP)
 	  $(PY) -m pip install -q -e ".[llm-server]" || \
 	  echo "llm-server: llama-cpp-python did not install; tests/test_llm_server.py will skip"
 
-test: lint chromium firefox postgresql llm-server
+test: lint docs chromium firefox postgresql llm-server
 	$(VENV)/bin/pytest
 
 clean:
-	rm -rf $(VENV) data runs
+	rm -rf $(VENV) data runs site

@@ -46,7 +46,9 @@ class PlannerSettings(BaseModel):
     max_retry_wait_s: float = Field(
         5.0, ge=0, le=120, description="Longest Retry-After honoured; longer waits fall back."
     )
-    temperature: float = Field(0.0, ge=0, le=2)
+    temperature: float = Field(
+        0.0, ge=0, le=2, description="Sampling temperature sent with every LLM request."
+    )
     seed: int | None = Field(0, description="Sent to the endpoint; part of the reply-cache key.")
     max_tokens: int | None = Field(
         None,
@@ -142,7 +144,7 @@ class Settings(BaseSettings):
         None, description="SQLAlchemy URL; default `sqlite:///<data_dir>/hybrid_agent.db`."
     )
     host: str = Field("127.0.0.1", description="Bind address of `hybrid-agent serve`.")
-    port: int = Field(8000, ge=1, le=65535)
+    port: int = Field(8000, ge=1, le=65535, description="Port `hybrid-agent serve` listens on.")
     api_keys: list[SecretStr] = Field(
         default_factory=list,
         description="Accepted `X-API-Key` values. Without keys the service binds to loopback only.",

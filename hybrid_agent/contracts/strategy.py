@@ -84,11 +84,10 @@ class Lookahead(Answer):
     taken. Otherwise the agent tries, in order, each plan "``idle_action`` for ``w`` steps, then a
     probe action for ``hold`` steps, then ``idle_action``" (each of ``probe_actions``, ``w`` = 0
     .. ``max_wait``) and last "``idle_action`` throughout"; of those that keep every life it takes
-    the first step of the one with the most game score over the horizon (the earliest on a tie;
-    an agent asked to, ``HybridAgent(lookahead_values=True)``, adds its executor's value of where
-    each plan ends). When none keeps every life, the executor's action is taken. A copy exists
-    only where the service runs the game itself (Atari); elsewhere, a client-side session say, it
-    is ignored.
+    the first step of the one with the most game score over the horizon (the earliest on a
+    tie). When none keeps every life, the executor's action is taken. A copy exists only where
+    the service runs the game itself (Atari); elsewhere, a client-side session say, the decision
+    records ``no_copy`` and the executor's action stands.
     """
 
     when: list[Condition] = Field(min_length=1, max_length=MAX_CONDITIONS)
