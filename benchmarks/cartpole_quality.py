@@ -127,13 +127,13 @@ class SeedResult:
 
 
 def run_ours(seed: int, args: argparse.Namespace) -> SolveTracker:
-    from hybrid_agent.envs import make_env
+    from hybrid_agent.envs import EnvSpec, make_env
     from hybrid_agent.executor import DQN
 
     # The preset's own periodic evaluation is switched off: this benchmark evaluates both sides
     # the same way, outside the training clock. No run_dir: no metric files (SB3 writes none).
     config = our_config("cartpole", args.set, eval_every=0)
-    dqn = DQN(config=config, env_id=ENV_ID, seed=seed)
+    dqn = DQN(config=config, env=EnvSpec(ENV_ID), seed=seed)
 
     def policy(obs: np.ndarray) -> int:
         return dqn.executor.act(obs).action  # greedy

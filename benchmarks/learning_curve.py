@@ -213,6 +213,7 @@ def plot(rows: list[EvalRow], baseline: dict[str, Any], path: Path, title: str) 
 def train(
     args: argparse.Namespace, baseline: dict[str, Any], csv_path: Path, png_path: Path, title: str
 ) -> list[EvalRow]:
+    from hybrid_agent.envs import EnvSpec
     from hybrid_agent.executor import DQN, latest_checkpoint
     from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES, PRESET_ENVS
 
@@ -239,13 +240,8 @@ def train(
         log(f"[learning_curve] resumed at step {dqn.num_timesteps} from {found}")
         start_seconds = resumed_seconds(clock_path, dqn.num_timesteps)
     else:
-        dqn = DQN(
-            config=config,
-            env_id=args.env_id,
-            seed=args.seed,
-            env_overrides=env_overrides,
-            run_dir=args.out / "run",
-        )
+        env_spec = EnvSpec(args.env_id, env_overrides)
+        dqn = DQN(config=config, env=env_spec, seed=args.seed, run_dir=args.out / "run")
     clock = TrainClock(start_seconds)
 
     def evaluate(step: int, episodes: int) -> None:

@@ -61,16 +61,13 @@ def _ms(calls: int, run: Callable[[int], None]) -> float:
 
 
 def measure(args: argparse.Namespace) -> dict[str, Any]:
+    from hybrid_agent.envs import EnvSpec
     from hybrid_agent.executor import DQN
     from hybrid_agent.executor.config import PRESET_ENV_OVERRIDES, PRESET_ENVS
 
     config = our_config(args.preset, args.set)
-    dqn = DQN(
-        config=config,
-        env_id=PRESET_ENVS[args.preset],
-        seed=args.seed,
-        env_overrides=PRESET_ENV_OVERRIDES.get(args.preset),
-    )
+    env_spec = EnvSpec(PRESET_ENVS[args.preset], PRESET_ENV_OVERRIDES.get(args.preset, {}))
+    dqn = DQN(config=config, env=env_spec, seed=args.seed)
     env, rng = dqn.env, np.random.default_rng(args.seed)
     n_actions = int(env.action_space.n)  # type: ignore[attr-defined]
     obs, _ = env.reset(seed=args.seed)

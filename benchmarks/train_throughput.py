@@ -104,13 +104,14 @@ class PhaseClock:
 
 
 def run_ours(args: argparse.Namespace) -> dict[str, Any]:
+    from hybrid_agent.envs import EnvSpec
     from hybrid_agent.executor import DQN
 
     set_threads(args.threads)
     config = seed_config(args)
     total = config.schedule.learning_starts + args.steps
     clock = PhaseClock(config.schedule.learning_starts)
-    dqn = DQN(config=config, env_id=ENV_ID, seed=args.seed)  # no run_dir: no metric files
+    dqn = DQN(config=config, env=EnvSpec(ENV_ID), seed=args.seed)  # no run_dir: no metric files
     dqn.learn(total, callback=lambda progress: clock.tick(progress.step), progress_bar=False)
     seconds = clock.elapsed()
     replay_bytes, capacity = dqn.replay.nbytes, dqn.replay.capacity

@@ -121,9 +121,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 
 def _untrained_executor_dqn() -> Any:
+    from hybrid_agent.envs import EnvSpec
     from hybrid_agent.executor import DQN, get_preset
 
-    return DQN(config=get_preset("videopinball"), env_id=ENV_ID, seed=0)
+    return DQN(config=get_preset("videopinball"), env=EnvSpec(ENV_ID), seed=0)
 
 
 def _planner(args: argparse.Namespace) -> Any:

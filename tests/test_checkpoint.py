@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from hybrid_agent.contracts.checkpoint import MODEL_FILE, STATE_FILE, STATE_META_FILE
+from hybrid_agent.envs import EnvSpec
 from hybrid_agent.executor import (
     DQN,
     CheckpointError,
@@ -37,7 +38,7 @@ SMALL = load_config(
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[DQN, Path]:
-    dqn = DQN(config=SMALL, env_id="CartPole-v1", seed=3)
+    dqn = DQN(config=SMALL, env=EnvSpec("CartPole-v1"), seed=3)
     dqn.learn(600)
     path = dqn.save(tmp_path_factory.mktemp("ckpt") / "model", include_state=True)
     return dqn, path

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hybrid_agent.envs import EnvSpec
 from hybrid_agent.executor import DQN, ReplaySample, TrainProgress, build_q_network, load_config
 from hybrid_agent.executor.exploration import Exploration, LinearSchedule
 from hybrid_agent.executor.update import DQNUpdate, FusedRMSprop
@@ -157,7 +158,7 @@ TINY = {
 
 
 def tiny(seed: int = 1, **overrides: object) -> DQN:
-    return DQN(config=load_config({**TINY, **overrides}), env_id="CartPole-v1", seed=seed)
+    return DQN(config=load_config({**TINY, **overrides}), env=EnvSpec("CartPole-v1"), seed=seed)
 
 
 def params(dqn: DQN) -> list[torch.Tensor]:
@@ -220,14 +221,16 @@ def test_set_stage_switches_env_and_applies_an_epsilon_floor() -> None:
     dqn = tiny()
     dqn.learn(100)
     stored = len(dqn.replay)
-    dqn.set_stage(env_overrides={"max_episode_steps": 20}, epsilon=0.5)
+    dqn.set_stage(EnvSpec("CartPole-v1", {"max_episode_steps": 20}), epsilon=0.5)
     progress: list[TrainProgress] = []
     dqn.learn(300, callback=progress.append)
     assert len(dqn.replay) == stored + 300  # the replay was kept
     assert min(p.epsilon for p in progress) == 0.5
-    assert all(length <= 20 for _, _, length in list(dqn._recent)[-5:])
+    assert all(length <= 20 for _, _, length in list(dqn.collector.recent)[-5:])
     with pytest.raises(ValueError, match="surprise"):
-        dqn.set_stage(env_overrides={"surprise": 1})
+        dqn.set_stage(EnvSpec("CartPole-v1", {"surprise": 1}))
+    with pytest.raises(ValueError, match="env_id"):
+        dqn.set_stage(EnvSpec("MountainCar-v0"))
     assert dqn.env_overrides == {"max_episode_steps": 20}  # a bad stage changes nothing
     dqn.set_stage()  # back to the base: no overrides, no floor
     assert dqn.env_overrides == {} and dqn.epsilon_floor is None

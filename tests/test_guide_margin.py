@@ -20,6 +20,7 @@ from hybrid_agent.contracts import (
     Strategy,
     StrategyRule,
 )
+from hybrid_agent.envs import EnvSpec
 from hybrid_agent.executor import DQN, DQNConfig, Executor, load_config
 from hybrid_agent.executor.checkpoint import read_meta
 from hybrid_agent.executor.networks import build_q_network
@@ -173,7 +174,7 @@ def test_training_with_rules_stores_their_choice_for_the_states_they_held() -> N
     config = load_config(
         {"preset": "cartpole", "learning_starts": 50, "buffer_size": 1_000, "guide_margin": 0.8}
     )
-    dqn = DQN(config=config, env_id="CartPole-v1", seed=0)
+    dqn = DQN(config=config, env=EnvSpec("CartPole-v1"), seed=0)
     strategist = PlanningStrategist.for_dqn(
         dqn, PushRightWhenLeaning(), cadence=Cadence(every_n=50, mode="sync")
     )
@@ -217,7 +218,7 @@ def test_a_checkpoint_names_the_planner_whose_rules_its_guide_margin_taught(
     config = load_config(
         {"preset": "cartpole", "learning_starts": 50, "buffer_size": 1_000, "guide_margin": margin}
     )
-    dqn = DQN(config=config, env_id="CartPole-v1", seed=0)
+    dqn = DQN(config=config, env=EnvSpec("CartPole-v1"), seed=0)
     _learn_under(dqn, PushRightWhenLeaning(), 120)
     dqn.save(tmp_path / "ckpt", include_state=True)
     dqn.close()
@@ -234,7 +235,7 @@ def test_a_checkpoint_names_the_planner_whose_rules_its_guide_margin_taught(
 
 def test_training_says_when_its_guide_margin_can_do_nothing() -> None:
     config = load_config({"preset": "cartpole", "learning_starts": 50, "guide_margin": 0.8})
-    dqn = DQN(config=config, env_id="CartPole-v1", seed=0)
+    dqn = DQN(config=config, env=EnvSpec("CartPole-v1"), seed=0)
     with pytest.warns(UserWarning, match="no strategist") as caught:
         dqn.learn(5)
     assert "guide_margin=0.8" in str(caught[0].message)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hybrid_agent.envs import make_env
+from hybrid_agent.envs import EnvSpec, make_env
 from hybrid_agent.executor import DQN, TrainProgress, get_preset, load_executor, play_episodes
 from hybrid_agent.executor.metrics import read_metrics
 
@@ -24,7 +24,7 @@ BUDGET = 50_000
 @pytest.mark.slow
 def test_cartpole_preset_solves_within_budget(tmp_path: Path) -> None:
     config = get_preset("cartpole")
-    dqn = DQN(config=config, env_id="CartPole-v1", seed=SEED, run_dir=tmp_path)
+    dqn = DQN(config=config, env=EnvSpec("CartPole-v1"), seed=SEED, run_dir=tmp_path)
     solved_at: list[int] = []
 
     def stop_when_solved(progress: TrainProgress) -> bool:

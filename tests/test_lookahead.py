@@ -16,7 +16,7 @@ from hybrid_agent.contracts import (
     compile_conditions,
     conditions_hold,
 )
-from hybrid_agent.envs import make_env
+from hybrid_agent.envs import EnvSpec, make_env
 from hybrid_agent.envs.lookahead import ActionCheck, CompiledLookahead, compile_lookahead
 
 VP = "ALE/VideoPinball-v5"
@@ -171,7 +171,7 @@ def test_run_episode_applies_the_planners_lookahead_and_reports_it() -> None:
     from hybrid_agent.executor import DQN, get_preset
     from hybrid_agent.planner import RulesPlanner
 
-    dqn = DQN(config=get_preset("videopinball"), env_id=VP, seed=0)
+    dqn = DQN(config=get_preset("videopinball"), env=EnvSpec(VP), seed=0)
     env = make_env(VP, seed=0, **dqn.env_overrides)
     records = {}
     for flag in (True, False):

@@ -1,5 +1,5 @@
-"""Strategies during training: the DQN's strategist seam, PlanningStrategist, and job specs
-with a ``strategy`` run end to end by a real local worker."""
+"""Strategies during training: the DQN's strategist seam (a StepPlan), PlanningStrategist, and
+job specs with a ``strategy`` run end to end by a real local worker."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from pydantic import ValidationError
 
 from hybrid_agent.config import PlannerSettings, Settings
 from hybrid_agent.contracts import Cadence, Planned, PlannerCall, PlanningContext, Strategy
+from hybrid_agent.envs import EnvSpec
 from hybrid_agent.executor import DQN, load_config
 from hybrid_agent.planner.rules import RulesPlanner
 from hybrid_agent.store import Store
@@ -39,7 +40,7 @@ class LeftOnly(RulesPlanner):
 
 
 def cartpole(seed: int, **config: Any) -> DQN:
-    return DQN(config=load_config({**CARTPOLE, **config}), env_id="CartPole-v1", seed=seed)
+    return DQN(config=load_config({**CARTPOLE, **config}), env=EnvSpec("CartPole-v1"), seed=seed)
 
 
 def replay_arrays(dqn: DQN, path: Path) -> dict[str, np.ndarray]:
@@ -89,20 +90,53 @@ def test_the_strategy_decides_every_training_action(tmp_path: Path) -> None:
     assert strategist.episodes == dqn.episodes + 1  # the first, then one per reset
 
 
+def test_a_strategist_handed_over_mid_episode_plans_from_there_and_detaches(
+    tmp_path: Path,
+) -> None:
+    dqn = cartpole(seed=3)
+    planner, calls = LeftOnly(), list[PlannerCall]()
+    strategist = PlanningStrategist.for_dqn(
+        dqn, planner, cadence=Cadence(every_n=1_000, mode="sync"), on_call=calls.append
+    )
+    try:
+        dqn.learn(30)  # alone: the lean path
+        arrays = replay_arrays(dqn, tmp_path / "alone.npz")
+        ended = bool(arrays["terminated"][-1] or arrays["truncated"][-1])
+        played, before = 0 if ended else episode_lengths(arrays)[-1], dqn.episodes
+        dqn.learn(30, strategist=strategist)
+        assert strategist.episodes == 1 + dqn.episodes - before  # the running one, then resets
+        first = planner.contexts[0]
+        assert (first.event, first.step, calls[0].requested_at_step) == (
+            "episode_start",
+            played,
+            played,
+        )
+        asked = len(calls)
+        dqn.learn(30)  # without it again: detached, it hears nothing
+        assert len(calls) == asked and dqn.collector.strategist is None
+    finally:
+        strategist.close()
+        dqn.close()
+    actions = replay_arrays(dqn, tmp_path / "all.npz")["actions"]
+    assert set(actions[30:60].tolist()) == {dqn.action_names.index("LEFT")}
+
+
 def test_lost_lives_and_rewards_reach_the_planner() -> None:
     dqn = cartpole(seed=2)
     planner = LeftOnly()
     strategist = PlanningStrategist.for_dqn(dqn, planner)
     obs = dqn.env.reset(seed=0)[0]
     try:
-        strategist.episode_start(dqn.env, obs, {"lives": 3})
-        assert strategist.before_step(dqn.env, obs, 0) is not None
-        strategist.after_step(-1.0, {"raw_reward": 5.0, "lives": 2, "life_lost": True}, 1)
-        strategy = strategist.before_step(dqn.env, obs, 1)
+        strategist.begin({"lives": 3}, env=dqn.env, obs=obs)
+        assert strategist.before_step().strategy is not None
+        info = {"raw_reward": 5.0, "lives": 2, "life_lost": True}
+        assert strategist.after_step(1, -1.0, info, obs=obs) == 5.0
+        planned = strategist.before_step()
+        strategy = planned.strategy
     finally:
         strategist.close()
         dqn.close()
-    assert strategy is not None and strategy.allowed_actions == ["LEFT"]
+    assert strategy is not None and strategy.allowed_actions == ["LEFT"] and planned.step == 1
     first, second = planner.contexts
     assert (first.event, first.lives) == ("episode_start", 3)
     assert (second.event, second.step, second.lives) == ("life_lost", 1, 2)

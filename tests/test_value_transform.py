@@ -63,6 +63,7 @@ def test_training_reward_clips_then_scales_and_rejects_non_finite() -> None:
 
 def test_a_lost_life_ends_the_bootstrapped_return_when_asked() -> None:
     """DQN stores `terminated` at a life loss with terminal_on_life_loss; the env plays on."""
+    from hybrid_agent.envs import EnvSpec
     from hybrid_agent.executor import DQN
 
     config = DQNConfig(
@@ -74,7 +75,7 @@ def test_a_lost_life_ends_the_bootstrapped_return_when_asked() -> None:
         terminal_on_life_loss=True,
         reward_clip=1.0,
     )
-    dqn = DQN(config=config, env_id="CartPole-v1", seed=0)
+    dqn = DQN(config=config, env=EnvSpec("CartPole-v1"), seed=0)
     # CartPole has no lives: fake a life loss every 7th step through the env's info.
     step = dqn.env.step
     count = {"n": 0}

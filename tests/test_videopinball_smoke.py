@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hybrid_agent.envs import EnvSpec
 from hybrid_agent.executor import DQN, FrameReplayBuffer, load_config, load_executor
 from hybrid_agent.executor.metrics import read_metrics
 
@@ -34,13 +35,8 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[DQN, Path]:
         }
     )
     # Short episodes, so that several end within the budget and rollout/* means exist.
-    dqn = DQN(
-        config=config,
-        env_id="ALE/VideoPinball-v5",
-        seed=0,
-        env_overrides={"max_episode_steps": 400, "nudge": 0},
-        run_dir=run_dir,
-    )
+    env = EnvSpec("ALE/VideoPinball-v5", {"max_episode_steps": 400, "nudge": 0})
+    dqn = DQN(config=config, env=env, seed=0, run_dir=run_dir)
     dqn.learn(STEPS)
     return dqn, run_dir
 

@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
     from hybrid_agent.contracts import DEFAULT_TOTAL_STEPS
-    from hybrid_agent.envs import env_family
+    from hybrid_agent.envs import EnvSpec, env_family
     from hybrid_agent.executor import DQN
 
     config, env_id, preset, env_overrides = resolve(args)
@@ -122,13 +122,7 @@ def _fresh(args: argparse.Namespace) -> tuple[Any, int, Path]:
         )
         + "\n"
     )
-    dqn = DQN(
-        config=config,
-        env_id=env_id,
-        seed=args.seed,
-        env_overrides=env_overrides,
-        run_dir=run_dir,
-    )
+    dqn = DQN(config=config, env=EnvSpec(env_id, env_overrides), seed=args.seed, run_dir=run_dir)
     return dqn, total, run_dir
 
 

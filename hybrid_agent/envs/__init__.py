@@ -1,5 +1,6 @@
-"""Environments: ``make_env`` with DQN preprocessing, action names, state describers,
-the override whitelist, ``TaskInfo`` for planners, and the reward-shaping wrapper."""
+"""Environments: ``make_env`` with DQN preprocessing (``EnvSpec``: one to build later), action
+names, state describers, the override whitelist, ``TaskInfo`` for planners, and the
+reward-shaping wrapper."""
 
 from hybrid_agent.envs.action_subset import PINBALL_NUDGE_ACTIONS, DropActions
 from hybrid_agent.envs.describers import (
@@ -9,7 +10,7 @@ from hybrid_agent.envs.describers import (
     VideoPinballDescriber,
     describer_for,
 )
-from hybrid_agent.envs.factory import make_env, task_info
+from hybrid_agent.envs.factory import EnvSpec, make_env, task_info
 from hybrid_agent.envs.families import CLASSIC_CONTROL, action_names, env_family
 from hybrid_agent.envs.fire_reset import FireOnReset
 from hybrid_agent.envs.life_loss import LifeLossInfo
@@ -31,6 +32,7 @@ __all__ = [
     "ClassicControlDescriber",
     "Describer",
     "DropActions",
+    "EnvSpec",
     "FireOnReset",
     "LifeLossInfo",
     "OverrideSpec",

@@ -1,8 +1,12 @@
-"""``make_env``: every environment the project runs, built the same way, plus its ``TaskInfo``."""
+"""``make_env``: every environment the project runs, built the same way, plus its ``TaskInfo``;
+``EnvSpec``: what a caller hands over so that someone else can build its envs."""
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import gymnasium as gym
@@ -85,6 +89,33 @@ def make_env(
     if seed is not None:
         env.action_space.seed(seed)
     return env
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """An env to build, as often as needed: ``make_env(env_id, reward_spec=..., **overrides)``.
+
+    The DQN trains on one (``DQN(env=EnvSpec(...))``) and builds its evaluation envs from it;
+    a curriculum stage is another. ``overrides`` are copied (read-only) and checked when an env
+    is made; ``reward_spec`` None: unshaped (the DQN reads None as its config's default).
+    """
+
+    env_id: str
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    reward_spec: RewardSpec | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "overrides", MappingProxyType(dict(self.overrides)))
+
+    def make(self, *, seed: int | None = None, render_mode: str | None = None) -> gym.Env[Any, Any]:
+        """A new env of this spec (``seed``, ``render_mode``: as in :func:`make_env`)."""
+        return make_env(
+            self.env_id,
+            seed=seed,
+            render_mode=render_mode,
+            reward_spec=self.reward_spec,
+            **self.overrides,
+        )
 
 
 def _make_atari(

@@ -4,6 +4,7 @@ Acting (`Executor`, `load_executor`) is separate from learning (`DQN`), as in Ti
 training surface is SB3's (`learn`, `predict`, `save`, `load`).
 """
 
+from hybrid_agent.envs import EnvSpec  # what DQN(env=...) takes
 from hybrid_agent.executor.checkpoint import (
     CheckpointError,
     CheckpointMeta,
@@ -44,6 +45,7 @@ __all__ = [
     "CheckpointMeta",
     "ConfigError",
     "DQNConfig",
+    "EnvSpec",
     "EpisodeResults",
     "Executor",
     "FrameReplayBuffer",

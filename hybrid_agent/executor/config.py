@@ -376,7 +376,9 @@ class DQNConfig(BaseModel):
 
     # -- reward shaping applied to the training env (raw game return is reported separately)
     reward_spec: RewardSpec | None = Field(
-        None, description="Default shaping of this config; `DQN(reward_spec=...)` replaces it."
+        None,
+        description="Default shaping of this config; the reward spec of the DQN's `EnvSpec` "
+        "replaces it.",
     )
 
     @model_validator(mode="before")

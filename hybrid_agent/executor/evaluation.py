@@ -1,4 +1,5 @@
-"""Evaluation: run whole episodes on several envs in lockstep, one batched forward per step."""
+"""Evaluation: run whole episodes on several envs in lockstep, one batched forward per step;
+`Evaluator`, a training run's evaluation envs and how it plays them."""
 
 from __future__ import annotations
 
@@ -8,9 +9,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from torch import nn
 
 from hybrid_agent.contracts import Strategy
-from hybrid_agent.envs import env_family
+from hybrid_agent.envs import EnvSpec, env_family
 from hybrid_agent.executor.config import DQNConfig
 from hybrid_agent.executor.executor import Executor
 
@@ -68,3 +70,39 @@ def play_episodes(
                 still.append(i)
         active = still
     return EpisodeResults(returns=returns, lengths=lengths)
+
+
+class Evaluator:
+    """A training run's evaluation: episodes of the network's greedy (or `epsilon`) play on
+    envs of their own, built from the run's `EnvSpec` without its reward shaping (returns are
+    raw game score anyway) and kept between evaluations; each evaluation acts with a fresh
+    executor seeded by `seed`, so evaluating never draws from the training run's RNGs."""
+
+    def __init__(self, network: nn.Module, action_names: Sequence[str]) -> None:
+        self.network = network
+        self.action_names = list(action_names)
+        self._envs: list[gym.Env[Any, Any]] = []
+
+    def run(self, env: EnvSpec, n_episodes: int, *, epsilon: float, seed: int) -> EpisodeResults:
+        """`n_episodes` episodes of `env` (its overrides), reset with seeds `seed`, `seed + 1`
+        and so on."""
+        if n_episodes < 1:
+            raise ValueError(f"n_episodes: must be >= 1, got {n_episodes}")
+        unshaped = EnvSpec(env.env_id, env.overrides)
+        while len(self._envs) < n_episodes:
+            self._envs.append(unshaped.make())
+        evaluator = Executor(
+            networks={"default": self.network}, action_names=self.action_names, seed=seed
+        )
+        return play_episodes(
+            evaluator,
+            self._envs[:n_episodes],
+            seeds=[seed + i for i in range(n_episodes)],
+            epsilon=epsilon,
+        )
+
+    def close(self) -> None:
+        """Close the envs (the next evaluation builds new ones: after a stage change)."""
+        for env in self._envs:
+            env.close()
+        self._envs = []

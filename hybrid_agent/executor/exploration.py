@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from hybrid_agent.executor.config import ExplorationConfig
+
 
 @dataclass(frozen=True, slots=True)
 class LinearSchedule:
@@ -27,6 +29,15 @@ class Exploration:
     kind: Literal["epsilon", "boltzmann"]
     schedule: LinearSchedule
     floor: float | None = None  # a curriculum stage's epsilon floor (epsilon-greedy only)
+
+    @classmethod
+    def of(cls, config: ExplorationConfig, steps: int, floor: float | None = None) -> Exploration:
+        """The config's schedule (epsilon or Boltzmann tau) decaying over `steps` env steps."""
+        if config.kind == "epsilon":
+            start, end = config.exploration_initial_eps, config.exploration_final_eps
+        else:
+            start, end = config.boltzmann_initial_tau, config.boltzmann_final_tau
+        return cls(config.kind, LinearSchedule(start, end, max(steps, 1)), floor)
 
     def epsilon(self, step: int) -> float:
         """Epsilon at `step` (0 under Boltzmann unless a floor applies)."""

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from hybrid_agent.contracts import CurriculumStage, EpisodeRecord, RewardSpec
+from hybrid_agent.envs import EnvSpec
 from hybrid_agent.executor.dqn import DQN, TrainProgress
 from hybrid_agent.executor.strategist import Strategist
 from hybrid_agent.training.curriculum import EvalResult, ProgressCallback
@@ -28,7 +29,7 @@ class DQNTrainee:
     @classmethod
     def create(cls, spec: JobSpec, *, run_dir: Path) -> DQNTrainee:
         config = spec.dqn_config().replace(eval_every=0, checkpoint_every=0)
-        dqn = DQN(config=config, env_id=spec.env_id, seed=spec.seed, run_dir=run_dir)
+        dqn = DQN(config=config, env=EnvSpec(spec.env_id), seed=spec.seed, run_dir=run_dir)
         dqn.exploration_steps = config.exploration_horizon(spec.total_steps)
         return cls(dqn)
 
@@ -49,7 +50,8 @@ class DQNTrainee:
     def set_stage(
         self, *, env_overrides: dict[str, Any], reward_spec: RewardSpec, epsilon: float | None
     ) -> None:
-        self.dqn.set_stage(env_overrides=env_overrides, reward_spec=reward_spec, epsilon=epsilon)
+        stage = EnvSpec(self.dqn.env_id, env_overrides, reward_spec)
+        self.dqn.set_stage(stage, epsilon=epsilon)
 
     def evaluate(self, n_episodes: int, *, epsilon: float | None, seed: int) -> EvalResult:
         return EvalResult(returns=self.dqn.evaluate(n_episodes, epsilon=epsilon, seed=seed))
@@ -71,7 +73,6 @@ class DQNTrainee:
         """
         from hybrid_agent.agent import HybridAgent
         from hybrid_agent.contracts import Cadence
-        from hybrid_agent.envs import make_env
         from hybrid_agent.executor.executor import Executor
         from hybrid_agent.planner.rules import RulesPlanner
 
@@ -86,8 +87,7 @@ class DQNTrainee:
             cadence=Cadence(every_n=RECORD_EVERY_N, mode="sync"),
             explore=0.0,
         )
-        overrides: dict[str, Any] = dict(stage.env_overrides)
-        env = make_env(dqn.env_id, **overrides)
+        env = EnvSpec(dqn.env_id, stage.env_overrides).make()
         try:
             return [agent.run_episode(env, seed=seed + i) for i in range(n_episodes)]
         finally:
