@@ -1,26 +1,37 @@
 # Two commands on a fresh machine: `make run` (the main job) and `make test`.
-# Both create .venv, install torch==2.13.0 first and then the project with its extras. From a
-# stock PyPI index on Linux that pin is the multi-GB CUDA build; pip takes the CPU build only
-# where one is on hand (a local wheel directory, say). For the CPU build, install it first from
-# PyTorch's CPU index (make then finds the pin satisfied):
+# Both create .venv and install torch==2.13.0 first, then the project: `make run` only its core
+# dependencies (what serving needs), `make test` (and `make install`) also the extras the checks
+# use (dev, postgres, bench, tensorboard, ray, docs). From a stock PyPI index on Linux that pin
+# is the multi-GB CUDA build; pip takes the CPU build only where one is on hand (a local wheel
+# directory, say). For the CPU build, install it first from PyTorch's CPU index (make then finds
+# the pin satisfied):
 #   python3 -m venv .venv && .venv/bin/pip install torch==2.13.0 \
 #       --index-url https://download.pytorch.org/whl/cpu
 VENV ?= .venv
 PY := $(VENV)/bin/python
+# CORE: the project and its core dependencies; STAMP: that plus the extras of the checks.
+CORE := $(VENV)/.installed-core
 STAMP := $(VENV)/.installed
+EXTRAS := dev,postgres,bench,tensorboard,ray,docs
 
 .PHONY: install run test lint docs chromium firefox postgresql llm-server clean
 
-$(STAMP): pyproject.toml
+$(CORE): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ".[dev,postgres,bench,tensorboard,ray,docs]"
+	$(PY) -m pip install -q -e .
+	touch $(CORE)
+
+$(STAMP): $(CORE)
+	$(PY) -m pip install -q -e ".[$(EXTRAS)]"
 	touch $(STAMP)
 
 install: $(STAMP)
 
-run: $(STAMP)
+# Serving needs only the core dependencies (Ray jobs, PostgreSQL and TensorBoard are extras:
+# `.venv/bin/pip install -e ".[ray]"` and so on; `make install` puts in all the checks' extras).
+run: $(CORE)
 	$(VENV)/bin/hybrid-agent serve
 
 lint: $(STAMP)

@@ -115,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
     supervisor = JobSupervisor(store=store, settings=settings)
     supervisor.start()
     interrupted = False
+    bar = JobProgress()
     try:
         while (job := repo.get(job_id)) is not None and job.status not in TERMINAL:
             try:
@@ -123,29 +124,70 @@ def run(args: argparse.Namespace) -> int:
                 if interrupted:
                     raise
                 interrupted = True
-                print("\ncancelling (stops at a checkpoint; Ctrl-C again to leave it running)")
+                bar.write("cancelling (stops at a checkpoint; Ctrl-C again to leave it running)")
                 repo.request_cancel(job_id)
-            _print_progress(job.progress)
+            bar.show(job.progress)
     except KeyboardInterrupt:
-        print(f"\nleft job {job_id} running/queued; `hybrid-agent serve` resumes it")
+        bar.close()
+        print(f"left job {job_id} running/queued; `hybrid-agent serve` resumes it")
         return 130
     finally:
+        bar.close()
         supervisor.stop()
         store.close()
     assert job is not None
-    print(f"\njob {job_id} {job.status}" + (f": {job.error}" if job.error else ""))
+    print(f"job {job_id} {job.status}" + (f": {job.error}" if job.error else ""))
     if job.model_name:
         print(f"model {job.model_name!r} registered")
     return 0 if job.status == "succeeded" else 1
 
 
-def _print_progress(progress: dict[str, Any]) -> None:
-    if not progress:
-        return
-    ret = progress.get("recent_mean_raw_return")
-    sys.stderr.write(
-        f"\r{progress.get('step', 0)}/{progress.get('total_steps', '?')} steps | "
-        f"stage {progress.get('stage')} | {progress.get('sps', 0):.0f} sps | "
-        f"return {'-' if ret is None else f'{ret:.1f}'} | eps {progress.get('epsilon', 0):.3f} "
-    )
-    sys.stderr.flush()
+class JobProgress:
+    """The job's progress as a tqdm bar on stderr (``step/total`` steps, then stage, sps,
+    recent mean return and epsilon), made at the first progress report. ``disable=None``:
+    nothing at all is written when stderr is not a TTY."""
+
+    def __init__(self) -> None:
+        self._bar: Any = None
+
+    def show(self, progress: dict[str, Any]) -> None:
+        if not progress:
+            return
+        total = progress.get("total_steps")
+        if self._bar is None:
+            from tqdm import tqdm
+
+            self._bar = tqdm(
+                total=total,
+                file=sys.stderr,
+                disable=None,
+                unit="step",
+                dynamic_ncols=True,
+                bar_format="{n_fmt}/{total_fmt} steps |{bar}| [{elapsed}<{remaining}{postfix}]",
+            )
+        bar = self._bar
+        if bar.disable:
+            return
+        if total is not None and total != bar.total:
+            bar.total = total  # a curriculum's stages may change it
+        ret = progress.get("recent_mean_raw_return")
+        shown = "-" if ret is None else f"{ret:.1f}"
+        bar.set_postfix_str(
+            f"stage {progress.get('stage')}, {progress.get('sps') or 0:.0f} sps, "
+            f"return {shown}, eps {progress.get('epsilon') or 0:.3f}",
+            refresh=False,
+        )
+        bar.n = int(progress.get("step") or 0)  # a job's step may go back (a resumed stage)
+        bar.refresh()
+
+    def write(self, message: str) -> None:
+        """A line on stdout, above the bar."""
+        if self._bar is not None and not self._bar.disable:
+            self._bar.write(message, file=sys.stdout)
+        else:
+            print(message)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None

@@ -2,16 +2,19 @@
 
 It owns the update statistics between two rollout records, the `MetricsLogger` calls (the
 rollout/*, train/*, time/* records every `log_every` steps and the eval/* ones after each
-periodic evaluation; names as in `metrics.py`), the last evaluation's returns, the steps per
-second of the running `learn` call, the progress line, and the `TrainProgress` that `learn`'s
-callback sees after every env step. The rollout means and counts are the collector's.
+periodic evaluation; names as in `metrics.py`; the hparams record), the last evaluation's
+returns, the steps per second of the running `learn` call, the progress bar (tqdm; none off a
+TTY), and the `TrainProgress` that `learn`'s callback sees after every env step. The rollout
+means and counts are the collector's.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -54,7 +57,7 @@ class RunLog:
     def start(self, end: int, *, progress_bar: bool) -> None:
         """A `learn` call runs from the collector's step to ``end``."""
         self._start = (self.collector.steps, time.perf_counter())
-        self._bar = ProgressLine(end) if progress_bar else None
+        self._bar = ProgressLine(end, initial=self.collector.steps) if progress_bar else None
 
     def sps(self) -> float:
         """Env steps per second since :meth:`start`."""
@@ -83,6 +86,23 @@ class RunLog:
                     "eval/mean_ep_length": float(np.mean(results.lengths)),
                 },
             )
+
+    def hparams(
+        self, config: Mapping[str, Any], metrics: Mapping[str, float | None] | None = None
+    ) -> None:
+        """The run's hyperparameters and the metrics they scored, to ``hparams.json`` and
+        TensorBoard's HParams tab (`MetricsLogger.hparams`); nothing without a run dir.
+        ``config``: a mapping such as ``DQNConfig.model_dump(mode="json")``; ``metrics``
+        default to the recent mean raw return and the last evaluation's mean."""
+        if self.logger is None:
+            return
+        if metrics is None:
+            means = self.collector.means
+            metrics = {
+                "recent_mean_raw_return": means.raw_return if means else None,
+                "eval_mean": self.last_eval_mean,
+            }
+        self.logger.hparams(config, metrics)
 
     def rollout(self, *, epsilon: float, sps: float, n_updates: int) -> None:
         """The record of the last `log_every` steps (the update means start over)."""
