@@ -13,10 +13,10 @@ import pytest
 from analysis_fixtures import VP, pinball_episode
 from openai_stub import OpenAIStub, chat_reply
 
-from hybrid_agent.commands import analyze as analyze_command
 from hybrid_agent.analysis.render_html import render_html
 from hybrid_agent.analysis.render_markdown import md_code_block, md_text, render_markdown
 from hybrid_agent.analysis.report import build_report
+from hybrid_agent.commands import analyze as analyze_command
 from hybrid_agent.config import PlannerSettings, get_settings
 from hybrid_agent.contracts import Analysis, EpisodeRecord, Report, Suggestion
 from hybrid_agent.planner.llm import LLMPlanner

@@ -74,7 +74,9 @@ def test_round_trip_gives_identical_q_values_and_actions(trained: tuple[DQN, Pat
         assert mine.action == theirs.action
     reloaded = DQN.load(path)
     assert reloaded.num_timesteps == 600
-    assert [reloaded.predict(o) for o in obs] == [dqn.predict(o) for o in obs]
+    assert [reloaded.predict(o)[0] for o in obs] == [dqn.predict(o)[0] for o in obs]
+    batch, state = reloaded.predict(obs)  # SB3's (action, state): an array for a batch
+    assert state is None and batch.tolist() == [dqn.predict(o)[0] for o in obs]
 
 
 def test_resume_restores_optimizer_replay_and_rng_exactly(trained: tuple[DQN, Path]) -> None:

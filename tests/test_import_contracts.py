@@ -139,3 +139,23 @@ def test_building_the_cli_loads_no_web_layer() -> None:
     assert "hybrid_agent.commands.train" in loaded  # the commands were imported
     assert sorted(m for m in loaded if m == "api" or m.startswith("api.")) == []
     assert sorted(loaded & {"fastapi", "starlette"}) == []
+
+
+def test_importing_the_package_loads_no_torch() -> None:
+    """``import hybrid_agent`` is light: its user-facing names load on first use (PEP 562)."""
+    loaded = _loaded_after("import hybrid_agent")
+    assert sorted(loaded & {"torch", "gymnasium", "numpy", "pydantic"}) == []
+    assert sorted(m for m in loaded if m.startswith("hybrid_agent.")) == []
+
+
+def test_the_package_names_resolve_on_first_use() -> None:
+    loaded = _loaded_after(
+        "from hybrid_agent import DQN, EnvSpec, HybridAgent, RulesPlanner, evaluate_policy, "
+        "load_executor, make_env\n"
+        "import hybrid_agent\n"
+        "assert DQN.__module__ == 'hybrid_agent.executor.dqn', DQN\n"
+        "assert set(hybrid_agent.__all__) <= set(dir(hybrid_agent))\n"
+        "assert all(getattr(hybrid_agent, n) is not None for n in hybrid_agent.__all__)"
+    )
+    assert {"torch", "hybrid_agent.executor.dqn", "hybrid_agent.agent"} <= loaded
+    assert sorted(loaded & HEAVY_MODULES) == []

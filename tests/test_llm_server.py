@@ -22,12 +22,12 @@ from server_fixture import run_server, server_settings_for, wait_episode
 from tiny_gguf import write_tiny_gguf
 
 from hybrid_agent.agent import HybridAgent
+from hybrid_agent.commands.planner import probe_inputs
 from hybrid_agent.config import PlannerSettings
 from hybrid_agent.contracts import Cadence, EpisodeRecord, PlannerCall
 from hybrid_agent.envs import make_env
 from hybrid_agent.executor.checkpoint import load_executor
 from hybrid_agent.planner import LLMPlanner
-from hybrid_agent.commands.planner import probe_inputs
 from hybrid_agent.planner.checks import (
     analysis_problems,
     curriculum_problems,

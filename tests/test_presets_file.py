@@ -9,6 +9,7 @@ from typing import Any
 import pytest
 
 from hybrid_agent.cli import COMMANDS, _parser, main
+from hybrid_agent.commands.train import resolve
 from hybrid_agent.contracts import RewardSpec, RewardTerm
 from hybrid_agent.envs import validate_overrides
 from hybrid_agent.executor.config import (
@@ -22,7 +23,6 @@ from hybrid_agent.executor.config import (
     parse_presets,
     preset_for_env,
 )
-from hybrid_agent.commands.train import resolve
 
 # ----------------------------------------------------------------- the constants before the move
 # A copy of the Python presets as they were before presets.toml held them: the expected values.

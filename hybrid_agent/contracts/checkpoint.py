@@ -12,6 +12,7 @@ REPLAY_FILE = "replay.npz"  # for resume: the replay (numpy, `allow_pickle=False
 
 CHECKPOINTS_DIR = "checkpoints"  # periodic checkpoints of a run, one `step_dir_name` each
 STEP_DIR_GLOB = "step-*"
+BEST_DIR = "best"  # a run's best-evaluated model so far: weights + meta, no resume state
 
 
 def step_dir_name(step: int) -> str:

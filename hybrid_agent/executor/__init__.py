@@ -21,10 +21,12 @@ from hybrid_agent.executor.config import (
     get_preset,
     load_config,
     parse_assignments,
+    preset_for_env,
 )
 from hybrid_agent.executor.dqn import DQN, TrainProgress
-from hybrid_agent.executor.evaluation import EpisodeResults, play_episodes
+from hybrid_agent.executor.evaluation import EpisodeResults, evaluate_policy, play_episodes
 from hybrid_agent.executor.executor import ActResult, Executor
+from hybrid_agent.executor.inputs import GymEnvSpec
 from hybrid_agent.executor.networks import QNetwork, build_q_network
 from hybrid_agent.executor.replay import (
     FrameReplayBuffer,
@@ -49,6 +51,7 @@ __all__ = [
     "EpisodeResults",
     "Executor",
     "FrameReplayBuffer",
+    "GymEnvSpec",
     "QNetwork",
     "Replay",
     "ReplayBuffer",
@@ -56,6 +59,7 @@ __all__ = [
     "Strategist",
     "TrainProgress",
     "build_q_network",
+    "evaluate_policy",
     "get_preset",
     "latest_checkpoint",
     "load_config",
@@ -65,5 +69,6 @@ __all__ = [
     "make_replay",
     "parse_assignments",
     "play_episodes",
+    "preset_for_env",
     "read_meta",
 ]

@@ -297,6 +297,7 @@ class TrainState(BaseModel):
     last_eval_returns: list[float] | None
     optimizer_param_groups: list[dict[str, Any]] = Field(max_length=16)
     acting_rng: dict[str, Any]
+    best_eval: tuple[int, float] | None = None  # (step, mean) of run_dir/best/; older: none
 
     @classmethod
     def read(cls, path: Path) -> TrainState:

@@ -94,7 +94,7 @@ class Collector:
         self.steps += 1
         self.agent_step.after_step(action, float(reward), info, obs=next_obs)
         episode = self._episode
-        episode[0] += info["raw_reward"]
+        episode[0] += float(info.get("raw_reward", reward))  # a caller's env may lack it
         episode[1] += float(reward)
         episode[2] += 1
         if terminated or truncated:

@@ -4,15 +4,15 @@ The loop is CleanRL's, in `learn`: collect one env step (`Collector`: the agent 
 with the schedule's epsilon or temperature, under a `Strategist`'s strategy when `learn` is
 given one), and every `train_freq` steps after `learning_starts` run `gradient_steps` updates
 (`DQNUpdate.step`), then the target update when `target_update_interval` steps have passed;
-evaluate, checkpoint (`resume.py`) and log (`RunLog`) on their schedules. The env is the
-caller's `EnvSpec`: the DQN builds its training and evaluation envs from it. Evaluation runs on
-envs of its own with its own RNG, so how often one evaluates never changes the training
-trajectory: a run is a function of (config, env, seed) alone.
+evaluate, checkpoint (`resume.py`) and log (`RunLog`) on their schedules. The env is an id, an
+`EnvSpec` or a Gymnasium env object (`inputs.py`); the DQN builds its evaluation envs (and, but
+for an env object, its training env) from it. Evaluation runs on envs of its own with its own
+RNG, so how often one evaluates never changes the training trajectory: a run is a function of
+(config, env, seed) alone.
 """
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -24,36 +24,41 @@ import numpy.typing as npt
 import torch
 
 from hybrid_agent.contracts import RewardSpec, Strategy
-from hybrid_agent.envs import EnvSpec, action_names
+from hybrid_agent.envs import EnvSpec
 from hybrid_agent.executor.checkpoint import PathLike
 from hybrid_agent.executor.collector import Collector
-from hybrid_agent.executor.config import DQNConfig
-from hybrid_agent.executor.evaluation import EpisodeResults, Evaluator, eval_epsilon
+from hybrid_agent.executor.evaluation import EpisodeResults, Evaluator, eval_epsilon, eval_seed
 from hybrid_agent.executor.executor import Executor
 from hybrid_agent.executor.exploration import Exploration
+from hybrid_agent.executor.inputs import ConfigLike, EnvLike, resolve, spaces_of
 from hybrid_agent.executor.networks import build_q_network
 from hybrid_agent.executor.replay import Replay, make_replay
-from hybrid_agent.executor.resume import load_dqn, save_dqn, write_periodic
+from hybrid_agent.executor.resume import load_dqn, save_dqn, write_best, write_periodic
 from hybrid_agent.executor.run_log import RunLog, TrainProgress
-from hybrid_agent.executor.strategist import Strategist
+from hybrid_agent.executor.strategist import Strategist, teacher
 from hybrid_agent.executor.update import DQNUpdate
 from hybrid_agent.executor.value_transform import ScoreUnits
 
 __all__ = ["DQN", "TrainProgress"]
 
-_EVAL_SEED_OFFSET = 1_000_003  # eval envs never share a seed with the training env
-
 
 class DQN:
-    """Deep Q-learning on the env of ``env``, acting through an `Executor` (`.executor`).
+    """Deep Q-learning on ``env`` through an `Executor` (`.executor`): ``DQN("cartpole",
+    "CartPole-v1")`` and ``DQN(config=cfg, env=EnvSpec(...))`` are one call (SB3's shape).
 
-    ``env.reward_spec`` None: the config's `reward_spec`. The base env is the run's; a
-    curriculum stage replaces it for a while (:meth:`set_stage`).
+    ``config``: a `DQNConfig`, a preset name, or ``"auto"``/None (the env id's preset). ``env``:
+    an env id (`make_env`, with the preset's env overrides), an `EnvSpec`, or a Gymnasium env
+    (Discrete actions, Box observations; trained on as it is, evaluated on
+    ``gymnasium.make(env.spec)``); `inputs.py`. ``reward_spec`` None: the config's. A stage
+    replaces the base env for a while (:meth:`set_stage`). With a ``run_dir``, an evaluation
+    (``schedule.eval_every``) with the best mean so far is saved as ``run_dir/best/`` (weights
+    + meta, ``metrics`` with ``best_eval_mean`` and ``best_eval_step``; no resume state).
     """
 
     def __init__(
-        self, *, config: DQNConfig, env: EnvSpec, seed: int = 0, run_dir: Path | None = None
+        self, config: ConfigLike, env: EnvLike, *, seed: int = 0, run_dir: Path | None = None
     ) -> None:
+        config, env, given = resolve(config, env, seed=int(seed))
         self.config = config
         self.seed = int(seed)
         reward_spec = env.reward_spec if env.reward_spec is not None else config.reward_spec
@@ -62,21 +67,15 @@ class DQN:
             torch.set_num_threads(config.torch_threads)
         torch.manual_seed(self.seed)
         acting_seed, replay_seed, env_seed = np.random.SeedSequence(self.seed).generate_state(3)
-        train_env = self.env_spec.make(seed=self.seed)
-        space = train_env.observation_space
-        obs_shape = tuple(space.shape or ())
-        if not isinstance(train_env.action_space, gym.spaces.Discrete):
-            raise ValueError(f"env_id: {env.env_id} has no discrete action space; DQN needs one")
-        n_actions = int(train_env.action_space.n)
-        self.obs_dtype = np.dtype(space.dtype).name
-        self.action_names = action_names(train_env)
+        train_env = given if given is not None else self.env_spec.make(seed=self.seed)
+        obs_shape, n_actions, self.obs_dtype, self.action_names = spaces_of(train_env, env.env_id)
         self.q_net = build_q_network(config, obs_shape, n_actions)
         target = build_q_network(config, obs_shape, n_actions)
         self.update = DQNUpdate(config=config, online=self.q_net, target=target)
         replay = make_replay(
             capacity=config.replay.buffer_size,
             obs_shape=obs_shape,
-            obs_dtype=np.dtype(space.dtype),
+            obs_dtype=np.dtype(self.obs_dtype),
             n_step=config.replay.n_step,
             gamma=config.optimisation.gamma,
             seed=int(replay_seed),
@@ -100,9 +99,8 @@ class DQN:
         self.exploration_steps: int | None = None  # resolved by the first learn()
         self.epsilon_floor: float | None = None
         self.target_block = 0  # num_timesteps // target_update_interval at the last sync
-        # The planner whose rules the guide margin taught this network (saved as the
-        # checkpoint's `guided_by`); set by each `learn` with a strategist and the margin on.
-        self.guided_by: str | None = None
+        self.guided_by: str | None = None  # whose rules the guide margin taught (`learn`)
+        self.best_eval: tuple[int, float] | None = None  # (step, mean) of run_dir/best/
 
     # -- what callers read ---------------------------------------------------------------------
 
@@ -151,13 +149,13 @@ class DQN:
 
     def learn(
         self,
-        total_steps: int,
+        total_timesteps: int,
         *,
         callback: Callable[[TrainProgress], bool | None] | None = None,
         progress_bar: bool = False,
         strategist: Strategist | None = None,
     ) -> DQN:
-        """Train for `total_steps` more env steps (counters continue across calls).
+        """Train for `total_timesteps` more env steps (counters continue across calls).
 
         `callback` runs after every env step; returning False stops training there.
         `strategist` plans each step: its `Strategy` is applied with the schedule's epsilon as
@@ -165,17 +163,18 @@ class DQN:
         actions only); the transitions go to the replay as always. Without one, acting takes
         the lean path. The same strategist carries on across calls; `learn` does not close it.
         """
-        if total_steps < 0:
-            raise ValueError(f"total_steps: must be >= 0, got {total_steps}")
-        if total_steps > 0:
-            self._hear(strategist)
+        if total_timesteps < 0:
+            raise ValueError(f"total_timesteps: must be >= 0, got {total_timesteps}")
+        if total_timesteps > 0:  # whose rules the guide margin teaches (warns: nobody's)
+            margin = self.config.optimisation.guide_margin
+            self.guided_by = teacher(margin, strategist, self.guided_by)
         if self.exploration_steps is None:
-            self.exploration_steps = self.config.exploration_horizon(total_steps)
+            self.exploration_steps = self.config.exploration_horizon(total_timesteps)
         exploration = Exploration.of(
             self.config.exploration, self.exploration_steps, self.epsilon_floor
         )
         schedule, collector, log = self.config.schedule, self.collector, self.log
-        end = collector.steps + total_steps
+        end = collector.steps + total_timesteps
         collector.attach(strategist)
         collector.start()
         log.start(end, progress_bar=progress_bar)
@@ -187,6 +186,7 @@ class DQN:
                 self._train_round()
             if schedule.eval_every and step % schedule.eval_every == 0:
                 log.evaluated(self._evaluate(schedule.eval_episodes, None, None))
+                write_best(self)
             if schedule.checkpoint_every and step % schedule.checkpoint_every == 0:
                 write_periodic(self)
             sps = log.sps()
@@ -196,6 +196,7 @@ class DQN:
             if callback is not None and callback(log.progress(epsilon=epsilon, sps=sps)) is False:
                 break
         log.stop()
+        log.hparams(self.config.model_dump(mode="json"))  # beside what they gave so far
         return self
 
     def _train_round(self) -> None:
@@ -207,19 +208,6 @@ class DQN:
         if block != self.target_block:
             self.update.update_target()
             self.target_block = block
-
-    def _hear(self, strategist: Strategist | None) -> None:
-        """What `learn`'s strategist means for the guide margin: whose rules it teaches, or
-        (nothing in a run would show it) that it teaches nothing."""
-        margin = self.config.optimisation.guide_margin
-        if strategist is not None and margin > 0:
-            self.guided_by = strategist.planner_name
-        elif strategist is None and margin > 0:
-            message = (
-                f"guide_margin={margin} (no rule actions to learn from) will do nothing: "
-                "learn() has no strategist: give it one, or a job a `strategy`"
-            )
-            warnings.warn(message, UserWarning, stacklevel=3)
 
     # -- curriculum stages ---------------------------------------------------------------------
 
@@ -243,7 +231,7 @@ class DQN:
         self.epsilon_floor = epsilon
         self.evaluator.close()
 
-    # -- evaluation and prediction -------------------------------------------------------------
+    # -- evaluation, prediction, checkpoints ---------------------------------------------------
 
     def evaluate(
         self, n_episodes: int, *, epsilon: float | None = None, seed: int | None = None
@@ -259,18 +247,29 @@ class DQN:
     def _evaluate(self, n_episodes: int, epsilon: float | None, seed: int | None) -> EpisodeResults:
         if epsilon is None:
             epsilon = eval_epsilon(self.config, self.env_id)
-        base = self.seed + _EVAL_SEED_OFFSET if seed is None else int(seed)
+        base = eval_seed(self.seed, seed)
         return self.evaluator.run(self.env_spec, n_episodes, epsilon=epsilon, seed=base)
 
     def predict(
-        self, obs: npt.ArrayLike, strategy: Strategy | None = None, deterministic: bool = True
-    ) -> int:
-        """The executor's action for `obs` (epsilon = the config's final epsilon if not
-        deterministic)."""
-        explore = 0.0 if deterministic else self.config.exploration.exploration_final_eps
-        return self.executor.act(obs, strategy, explore=explore).action
+        self,
+        observation: npt.ArrayLike,
+        state: None = None,
+        episode_start: npt.ArrayLike | None = None,
+        deterministic: bool = True,
+        *,
+        strategy: Strategy | None = None,
+    ) -> tuple[int | npt.NDArray[np.int64], None]:
+        """SB3's ``(action, state)``: an int for one observation, an array for a batch (B, ...).
 
-    # -- checkpoints ---------------------------------------------------------------------------
+        ``state`` is always None (no recurrent state); ``episode_start`` is accepted and unused.
+        Not ``deterministic``: epsilon is the config's final epsilon. ``strategy``: the
+        executor acts under it (its skill, biases and action mask), as under a planner.
+        """
+        explore = 0.0 if deterministic else self.config.exploration.exploration_final_eps
+        obs = np.asarray(observation)
+        if obs.ndim == len(self.q_net.obs_shape) + 1:
+            return self.executor.act_batch(obs, strategy, explore=explore)[0], None
+        return self.executor.act(obs, strategy, explore=explore).action, None
 
     def save(self, path: PathLike, *, include_state: bool = False) -> Path:
         """Write a checkpoint directory: weights + metadata, and with `include_state` the

@@ -9,6 +9,8 @@ the replay with its own RNG (`replay.npz`). `load_dqn` (`DQN.load`) rebuilds a D
 checkpoint, its env from the metadata (env id, overrides, reward spec), and with `resume`
 restores all of the above, so that `learn` carries on as if never stopped. `write_periodic`
 writes a run directory's periodic checkpoints; only the newest keeps the resume state.
+`write_best` keeps ``run_dir/best/``: the model of the best evaluation so far (weights + meta,
+its step and mean in the metrics), its (step, mean) carried in the resume state.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import torch
 
 from hybrid_agent.contracts import RewardSpec
 from hybrid_agent.contracts.checkpoint import (
+    BEST_DIR,
     CHECKPOINTS_DIR,
     MODEL_FILE,
     REPLAY_FILE,
@@ -42,20 +45,24 @@ from hybrid_agent.executor.checkpoint import (
     write_checkpoint,
     write_json,
 )
+from hybrid_agent.executor.inputs import spec_for_id
 from hybrid_agent.executor.replay import load_replay
 
 if TYPE_CHECKING:
     from hybrid_agent.executor.dqn import DQN
 
 
-def save_dqn(dqn: DQN, path: PathLike, *, include_state: bool) -> Path:
+def save_dqn(
+    dqn: DQN, path: PathLike, *, include_state: bool, extra_metrics: dict[str, float] | None = None
+) -> Path:
     """``DQN.save``: the checkpoint directory ``path`` of ``dqn`` (``include_state``: with
-    the resume state)."""
+    the resume state; ``extra_metrics`` join the metadata's metrics)."""
     means = dqn.collector.means
     metrics = {
         "recent_mean_raw_return": means.raw_return if means else None,
         "recent_mean_shaped_return": means.shaped_return if means else None,
         "last_eval_mean": dqn.log.last_eval_mean,
+        **(extra_metrics or {}),
     }
     meta = make_meta(
         env_id=dqn.env_id,
@@ -100,6 +107,7 @@ def write_state(dqn: DQN, directory: Path) -> None:
         last_eval_returns=dqn.last_eval_returns,
         optimizer_param_groups=optimizer["param_groups"],
         acting_rng=dqn.executor.rng_state,
+        best_eval=dqn.best_eval,
     )
     write_json(directory / STATE_META_FILE, state.model_dump(mode="json"))
     if dqn.config.replay.checkpoint_replay:
@@ -118,7 +126,7 @@ def load_dqn(
     reward_spec = (state.base_reward_spec if state else meta.reward_spec) or RewardSpec()
     dqn = cls(
         config=meta.config,
-        env=EnvSpec(meta.env_id, overrides, reward_spec),
+        env=spec_for_id(meta.env_id, overrides, reward_spec),
         seed=seed if seed is not None else (state.seed if state else 0),
         run_dir=run_dir,
     )
@@ -169,6 +177,7 @@ def _restore(
     dqn.exploration_steps = state.exploration_steps
     dqn.target_block = state.target_block
     dqn.last_eval_returns = state.last_eval_returns
+    dqn.best_eval = state.best_eval
     collector.restore_recent(state.recent_episodes)
     if (path / REPLAY_FILE).is_file():
         replay = load_replay(path / REPLAY_FILE)
@@ -195,3 +204,16 @@ def write_periodic(dqn: DQN) -> None:
         if older != newest:
             for name in (STATE_FILE, STATE_META_FILE, REPLAY_FILE):
                 (older / name).unlink(missing_ok=True)
+
+
+def write_best(dqn: DQN) -> None:
+    """After an evaluation: ``run_dir/best/`` becomes this model when its mean beats every
+    earlier evaluation's of the run (atomically, as every checkpoint; no resume state)."""
+    mean = dqn.log.last_eval_mean
+    if dqn.run_dir is None or mean is None:
+        return
+    if dqn.best_eval is not None and mean <= dqn.best_eval[1]:
+        return
+    dqn.best_eval = (dqn.num_timesteps, float(mean))
+    metrics = {"best_eval_mean": float(mean), "best_eval_step": float(dqn.num_timesteps)}
+    save_dqn(dqn, dqn.run_dir / BEST_DIR, include_state=False, extra_metrics=metrics)

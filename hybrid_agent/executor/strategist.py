@@ -10,6 +10,7 @@ lives with the implementation (`hybrid_agent.training.strategist.PlanningStrateg
 
 from __future__ import annotations
 
+import warnings
 from typing import Protocol
 
 from hybrid_agent.contracts import StepPlan
@@ -30,3 +31,18 @@ class Strategist(StepPlan, Protocol):
         """The planner whose strategies this gives (`Planner.name`: `rules`, `llm`); a DQN
         trained under them with the guide margin records it as its checkpoint's `guided_by`."""
         ...
+
+
+def teacher(margin: float, strategist: Strategist | None, guided_by: str | None) -> str | None:
+    """Whose rules a `learn` call's guide margin teaches (the checkpoint's `guided_by`): the
+    strategist's planner; without one, ``guided_by`` stays, and a margin > 0 warns that it
+    will teach nothing (nothing in a run would show it)."""
+    if strategist is not None and margin > 0:
+        return strategist.planner_name
+    if strategist is None and margin > 0:
+        message = (
+            f"guide_margin={margin} (no rule actions to learn from) will do nothing: "
+            "learn() has no strategist: give it one, or a job a `strategy`"
+        )
+        warnings.warn(message, UserWarning, stacklevel=3)
+    return guided_by
