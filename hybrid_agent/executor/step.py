@@ -42,9 +42,9 @@ from hybrid_agent.envs.lookahead import ActionCheck
 from hybrid_agent.executor.executor import Executor, PreparedAct, forward
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: one per step, and frozen init costs 3x more (PlannedStep)
 class Decision:
-    """The record of one step's decision."""
+    """The record of one step's decision (read it; nothing should change it)."""
 
     step: int  # 0-based within the episode
     action: int  # the action to take: the executor's, or the lookahead's replacement
