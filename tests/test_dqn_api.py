@@ -146,3 +146,16 @@ def test_the_best_so_far_survives_a_resume(tmp_path: Path) -> None:
     assert dqn.best_eval is not None
     path = dqn.save(tmp_path / "resume", include_state=True)
     assert DQN.load(path, resume=True).best_eval == dqn.best_eval
+
+
+def test_run_dir_may_be_a_string_as_paths_are_elsewhere(tmp_path: Path) -> None:
+    from hybrid_agent.executor import latest_checkpoint
+
+    config = load_config({**TINY, "checkpoint_every": 100})
+    dqn = DQN(config, "CartPole-v1", run_dir=str(tmp_path))
+    dqn.learn(200)
+    assert dqn.run_dir == tmp_path
+    found = latest_checkpoint(str(tmp_path))
+    assert found is not None and found.parent.parent == tmp_path
+    resumed = DQN.load(found, resume=True, run_dir=str(tmp_path))
+    assert resumed.run_dir == tmp_path and resumed.num_timesteps == 200

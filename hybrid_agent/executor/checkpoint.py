@@ -279,9 +279,9 @@ def load_executor(
 # --------------------------------------------------------------------------- resume state
 
 
-def latest_checkpoint(run_dir: Path) -> Path | None:
+def latest_checkpoint(run_dir: PathLike) -> Path | None:
     """The newest periodic checkpoint that can resume a run, if any."""
-    candidates = sorted((run_dir / CHECKPOINTS_DIR).glob(STEP_DIR_GLOB))
+    candidates = sorted((Path(run_dir) / CHECKPOINTS_DIR).glob(STEP_DIR_GLOB))
     resumable = [c for c in candidates if (c / STATE_META_FILE).is_file()]
     return resumable[-1] if resumable else None
 

@@ -69,7 +69,7 @@ class DQN:
         env: EnvLike,
         *,
         seed: int = 0,
-        run_dir: Path | None = None,
+        run_dir: PathLike | None = None,
         device: str | torch.device = "auto",
     ) -> None:
         # First of all: a device this machine lacks is one clear DeviceError, before any env.
@@ -130,7 +130,7 @@ class DQN:
                 env_seed=int(env_seed),
             )
         self.evaluator = Evaluator(self.q_net, self.action_names)
-        self.run_dir = run_dir
+        self.run_dir = run_dir = Path(run_dir) if run_dir is not None else None
         self.log = RunLog(self.collector, run_dir)
         self.exploration_steps: int | None = None  # resolved by the first learn()
         # Env step at which prioritized replay's beta reaches 1: the end of the first learn()
@@ -381,7 +381,7 @@ class DQN:
         path: PathLike,
         *,
         resume: bool = False,
-        run_dir: Path | None = None,
+        run_dir: PathLike | None = None,
         seed: int | None = None,
         device: str | torch.device = "auto",
     ) -> DQN:
@@ -389,6 +389,7 @@ class DQN:
         reward spec), on ``device`` (checkpoints are device-free: one saved on a GPU loads on
         the CPU and back). With `resume`, also restore the optimizer, counters, RNG states and
         replay (when saved), so `learn` continues the run."""
+        run_dir = Path(run_dir) if run_dir is not None else None
         return load_dqn(cls, path, resume=resume, run_dir=run_dir, seed=seed, device=device)
 
     def close(self) -> None:
