@@ -6,8 +6,8 @@ the same games, budget, env and evaluation protocol.
     python -m benchmarks.peer_learning report          # table + curves from the result files
 
 One *run* is (agent, game, seed): ``--steps`` agent steps (250k; 4 frames each) of training,
-evaluated at step 0 and every ``--eval-every`` steps (25k) on ``--eval-episodes`` full games
-(10) at epsilon 0.05 (the game's ``eval_epsilon``: 0.001 for ``breakout100k``), game ``i`` reset
+evaluated at step 0 (not ``breakout100k``) and every ``--eval-every`` steps (25k) on
+``--eval-episodes`` full games (10) at epsilon 0.05 (the game's ``eval_epsilon``: 0.001 for ``breakout100k``), game ``i`` reset
 with seed ``EVAL_SEED + i`` (7,300,000 + i: a range no other benchmark or test uses). Scores are
 the raw game score (``info["raw_reward"]``), no clipping, no shaping, v5's sticky actions 0.25,
 the 108k-frame cap. Both agents train and are evaluated on the env
@@ -57,6 +57,10 @@ class Game:
     overrides: dict[str, Any]
     preset: str  # our shipped preset for it
     eval_epsilon: float = EVAL_EPSILON  # both agents' epsilon in its evaluation games
+    # Evaluate the untrained agent at step 0 too. Off where the protocol reports only the end:
+    # at epsilon 0.001 an untrained greedy net seldom presses FIRE after a lost ball, so its
+    # Breakout games run to the 108k-frame cap (40 s a game here; 100 games would be an hour).
+    eval_start: bool = True
 
 
 GAMES = {
@@ -65,11 +69,15 @@ GAMES = {
     "videopinball": Game("ALE/VideoPinball-v5", {"nudge": 0}, "videopinball"),
     "breakout": Game("ALE/Breakout-v5", {}, "breakout"),
     # The Atari 100k protocol's env (Kaiser et al. 2019, as DER, SPR and BBF report it): no
-    # sticky actions, evaluated at epsilon 0.001 as BBF's (bbf/configs/BBF.gin); run it with
-    # --steps 100000 --eval-every 25000 --eval-episodes 100 (BBF plays 100 games). What still
-    # differs: benchmarks/notes/published_atari100k.md.
+    # sticky actions, evaluated at epsilon 0.001 as BBF's (bbf/configs/BBF.gin) at the end of
+    # training only; run it with --steps 100000 --eval-every 100000 --eval-episodes 100 (BBF
+    # plays 100 games). What still differs: benchmarks/notes/published_atari100k.md.
     "breakout100k": Game(
-        "ALE/Breakout-v5", {"repeat_action_probability": 0.0}, "breakout", eval_epsilon=0.001
+        "ALE/Breakout-v5",
+        {"repeat_action_probability": 0.0},
+        "breakout",
+        eval_epsilon=0.001,
+        eval_start=False,
     ),
 }
 
@@ -236,6 +244,8 @@ class Evaluations:
         self.result, self.results_dir, self.clock = result, results_dir, clock
 
     def due(self, step: int) -> bool:
+        if step == 0 and not GAMES[self.result.game].eval_start:
+            return False
         done = {p.step for p in self.result.points}
         return step % self.result.eval_every == 0 and step not in done
 

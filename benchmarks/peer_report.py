@@ -7,6 +7,10 @@ Per agent and game, over the seeds whose run reached its budget: the final evalu
 pooled, the area under the curve (the time-average of the evaluation means over the budget,
 trapezoids), training and evaluation wall time, and training steps/s. Runs still going are
 counted apart and drawn dashed. The ratio column is ours / SB3's final mean on the same game.
+
+Then the decisions registered in ``benchmarks/notes/peer_decisions.md``, each once all three
+seeds of both sides are complete: every component against the preset alone per game
+(Mann-Whitney over the 30 pooled final games, alpha 0.05), and ours as shipped against SB3.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import emit_json, print_table
+from hybrid_agent.analysis.stats import mann_whitney, welch
 
 # Two-sided 95% quantiles of Student's t by degrees of freedom (n seeds - 1).
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
@@ -65,6 +70,76 @@ def summarise(runs: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, Any
             "seeds": [r["seed"] for r in done],
         }
     return out
+
+
+ALPHA = 0.05
+SEEDS = (0, 1, 2)  # a decision waits for all three
+COMPONENTS = ("ours_per", "ours_qr", "ours_de")  # each against "ours", the preset alone
+SHIPPED = {"videopinball": "ours_guided", "breakout": "ours"}  # ours as shipped, per game
+
+
+def finals(runs: list[dict[str, Any]], agent: str, game: str) -> dict[int, list[float]] | None:
+    """Seed -> its final evaluation's games, once every seed of ``SEEDS`` is complete."""
+    done = {
+        r["seed"]: r["points"][-1]["returns"]
+        for r in runs
+        if (r["agent"], r["game"], r["complete"]) == (agent, game, True)
+    }
+    return {s: done[s] for s in SEEDS} if all(s in done for s in SEEDS) else None
+
+
+def compare(a: dict[int, list[float]], b: dict[int, list[float]]) -> dict[str, Any]:
+    """a against b over their pooled final games; means of the seeds' means beside it."""
+    pa, pb = [x for s in SEEDS for x in a[s]], [x for s in SEEDS for x in b[s]]
+    _, p = mann_whitney(pa, pb)
+    ma, mb = statistics.fmean(pa), statistics.fmean(pb)
+    return {
+        "mean": ma,
+        "base_mean": mb,
+        "ratio": ma / mb if mb else math.nan,
+        "mann_whitney_p": p,
+        "welch_p": welch(pa, pb)[2],
+        "seed_means": [statistics.fmean(a[s]) for s in SEEDS],
+        "base_seed_means": [statistics.fmean(b[s]) for s in SEEDS],
+    }
+
+
+def verdict(row: dict[str, Any]) -> str:
+    """Decision 1's rule: helps / hurts at alpha, else neutral (and none of the three is
+    cheaper than the preset, so a neutral component leaves the preset)."""
+    if row["mann_whitney_p"] >= ALPHA:
+        return "neutral: leaves the preset (not cheaper)"
+    return "helps: stays in the preset" if row["mean"] > row["base_mean"] else "hurts: leaves"
+
+
+def decisions(runs: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The registered decisions whose runs are all complete; the others say what they wait for."""
+    out: dict[str, dict[str, Any]] = {}
+    for game in sorted({r["game"] for r in runs} & {"videopinball", "breakout"}):
+        pairs = [(c, "ours") for c in COMPONENTS] + [(SHIPPED[game], "sb3")]
+        for agent, base in pairs:
+            a, b = finals(runs, agent, game), finals(runs, base, game)
+            key = f"{agent} vs {base} / {game}"
+            if a is None or b is None:
+                out[key] = {"waiting": "all of seeds 0, 1, 2 complete on both sides"}
+                continue
+            row = compare(a, b)
+            if base == "sb3":
+                row["met"] = row["ratio"] >= 1.5
+            else:
+                row["verdict"] = verdict(row)
+            out[key] = row
+    return out
+
+
+def decision_cells(row: dict[str, Any]) -> list[Any]:
+    numbers = [row.get(k, math.nan) for k in ("mean", "base_mean", "ratio")]
+    tests = [row.get("mann_whitney_p", math.nan), row.get("welch_p", math.nan)]
+    if "waiting" in row:
+        outcome = "waits for " + row["waiting"]
+    else:
+        outcome = row.get("verdict") or ("1.5x met" if row["met"] else "1.5x missed")
+    return [*numbers, *tests, outcome]
 
 
 def plot(runs: list[dict[str, Any]], png: Path) -> None:
@@ -146,5 +221,17 @@ def report(results_dir: Path, png: Path) -> None:
         ],
         rows,
     )
+    decided = decisions(runs)
+    print_table(
+        "Registered decisions (benchmarks/notes/peer_decisions.md): pooled final games",
+        ["comparison", "mean", "base", "ratio", "Mann-Whitney p", "Welch p", "outcome"],
+        [[key, *decision_cells(row)] for key, row in decided.items()],
+    )
     plot(runs, png)
-    emit_json({"png": str(png), "table": {f"{a}/{g}": v for (a, g), v in table.items()}})
+    emit_json(
+        {
+            "png": str(png),
+            "table": {f"{a}/{g}": v for (a, g), v in table.items()},
+            "decisions": decided,
+        }
+    )

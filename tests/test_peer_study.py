@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks.peer_learning import AGENTS, GAMES, Point, RunResult, load_result
-from benchmarks.peer_report import area, summarise
+from benchmarks.peer_report import SEEDS, area, summarise
 from benchmarks.peer_sb3 import sb3_hyperparameters
 
 
@@ -76,3 +76,46 @@ def test_the_atari_100k_game_is_evaluated_as_bbf_is_and_says_so() -> None:
     assert {GAMES[g].eval_epsilon for g in ("videopinball", "breakout")} == {0.05}
     result = RunResult("ours", "breakout100k", 0, 100_000, 25_000, 100, 1)
     assert result.to_json()["eval_epsilon"] == 0.001
+
+
+def test_the_atari_100k_game_is_evaluated_at_the_end_only() -> None:
+    from benchmarks.common import TrainClock
+    from benchmarks.peer_learning import Evaluations
+
+    short = Evaluations(
+        RunResult("ours", "breakout100k", 0, 100_000, 100_000, 100, 1), Path(), TrainClock()
+    )
+    assert [short.due(s) for s in (0, 50_000, 100_000)] == [False, False, True]
+    usual = Evaluations(
+        RunResult("ours", "breakout", 0, 50_000, 25_000, 10, 1), Path(), TrainClock()
+    )
+    assert [usual.due(s) for s in (0, 10_000, 25_000, 50_000)] == [True, False, True, True]
+
+
+def test_the_registered_decisions_follow_their_rule() -> None:
+    from benchmarks.peer_report import decisions
+
+    def runs(agent: str, base: float, complete: bool = True) -> list[dict]:
+        # ten final games per seed: base + seed + 0..9, so every game of a higher base wins
+        return [
+            _run(agent, s, [base + s + i for i in range(10)], complete).to_json() for s in SEEDS
+        ]
+
+    everything = (
+        runs("ours", 100.0)
+        + runs("ours_per", 1000.0)  # every game above the preset's
+        + runs("ours_qr", 100.0)  # the same games
+        + runs("ours_de", 0.0, complete=False)  # still going
+        + runs("sb3", 50.0)
+    )
+    decided = decisions(everything)
+    assert decided["ours_per vs ours / breakout"]["verdict"].startswith("helps")
+    assert decided["ours_per vs ours / breakout"]["mann_whitney_p"] < 1e-6
+    same = decided["ours_qr vs ours / breakout"]
+    assert same["mann_whitney_p"] == 1.0 and same["verdict"].startswith("neutral")
+    assert "waiting" in decided["ours_de vs ours / breakout"]
+    shipped = decided["ours vs sb3 / breakout"]  # Breakout's shipped agent is the preset
+    assert shipped["ratio"] == pytest.approx((100 + 1 + 4.5) / (50 + 1 + 4.5))
+    assert shipped["met"] is True  # 105.5 / 55.5 = 1.90
+    close = decisions(runs("ours", 100.0) + runs("sb3", 90.0))["ours vs sb3 / breakout"]
+    assert close["ratio"] == pytest.approx(105.5 / 95.5) and close["met"] is False
