@@ -1,4 +1,5 @@
-"""What prioritized replay and the quantile head cost in training speed and replay memory.
+"""What prioritized replay, the quantile head and the data-efficient schedule cost in training
+speed and replay memory.
 
     python -m benchmarks.component_cost [--rounds 3] [--steps 2000] [--learning-starts 2000]
 
@@ -33,6 +34,13 @@ VARIANTS = {
     "preset": [],
     "prioritized": ["--set", "replay.prioritized=true"],
     "quantile": ["--set", "network.head=quantile"],
+    # The peer study's ours_de: four times the updates per env step, the target synced every 1k.
+    "data_efficient": [
+        "--set",
+        "schedule.train_freq=1",
+        "--set",
+        "schedule.target_update_interval=1000",
+    ],
 }
 
 

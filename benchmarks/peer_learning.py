@@ -7,13 +7,13 @@ the same games, budget, env and evaluation protocol.
 
 One *run* is (agent, game, seed): ``--steps`` agent steps (250k; 4 frames each) of training,
 evaluated at step 0 (not ``breakout100k``) and every ``--eval-every`` steps (25k) on
-``--eval-episodes`` full games (10) at epsilon 0.05 (the game's ``eval_epsilon``: 0.001 for ``breakout100k``), game ``i`` reset
-with seed ``EVAL_SEED + i`` (7,300,000 + i: a range no other benchmark or test uses). Scores are
-the raw game score (``info["raw_reward"]``), no clipping, no shaping, v5's sticky actions 0.25,
-the 108k-frame cap. Both agents train and are evaluated on the env
-``hybrid_agent.envs.make_env`` builds for the game (``GAMES``), so the preprocessing (frame skip
-4 with max-pooling, 84x84 grey, 4-frame stack, up to 30 no-ops, FIRE at reset) is the same on
-both sides.
+``--eval-episodes`` full games (10) at epsilon 0.05 (the game's ``eval_epsilon``: 0.001 for
+``breakout100k``), game ``i`` reset with seed ``EVAL_SEED + i`` (7,300,000 + i: a range no other
+benchmark or test uses). Scores are the raw game score (``info["raw_reward"]``), no clipping, no
+shaping, v5's sticky actions 0.25, the 108k-frame cap. Both agents train and are evaluated on
+the env ``hybrid_agent.envs.make_env`` builds for the game (``GAMES``), so the preprocessing
+(frame skip 4 with max-pooling, 84x84 grey, 4-frame stack, up to 30 no-ops, FIRE at reset) is
+the same on both sides.
 
 Each run writes its own result file, ``benchmarks/results/peer/<agent>-<game>-s<seed>.json``,
 after every evaluation (the curve so far, training seconds, steps/s, the machine), and keeps
