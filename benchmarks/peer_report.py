@@ -169,7 +169,12 @@ def plot(runs: list[dict[str, Any]], png: Path) -> None:
                 alpha=0.85,
                 label=run["agent"] if first else None,
             )
-        ax.set_title(f"{game}: eval mean of 10 games (epsilon 0.05) per seed", fontsize=9)
+        first_run = next(r for r in runs if r["game"] == game)
+        ax.set_title(
+            f"{game}: eval mean of {first_run['eval_episodes']} games (epsilon "
+            f"{first_run.get('eval_epsilon', 0.05)}) per seed",
+            fontsize=9,
+        )
         ax.set_xlabel("agent steps")
         ax.set_ylabel("raw game score")
         ax.xaxis.set_major_formatter("{x:,.0f}")
